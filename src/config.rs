@@ -1,0 +1,343 @@
+//! Typed configuration: embedded defaults, then an optional TOML file, then
+//! `CHANGEDET__SECTION__KEY` environment variables.
+//!
+//! The embedded `config/default.toml` lists every key, so it doubles as the
+//! schema: a file or environment variable naming a key it lacks is refused,
+//! and an environment value is parsed as the type of its default. Every error
+//! names the key, so a typo fails at start instead of being silently ignored.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::{Table, Value};
+
+use crate::index::PairingParams;
+
+const DEFAULTS: &str = include_str!("../config/default.toml");
+const ENV_PREFIX: &str = "CHANGEDET__";
+
+/// The whole configuration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Listeners and request handling.
+    pub server: ServerConfig,
+    /// Database and blob store.
+    pub storage: StorageConfig,
+    /// Input size limits.
+    pub limits: LimitsConfig,
+    /// Pairing defaults (overridable per request).
+    pub pairing: PairingParams,
+    /// ONNX Runtime.
+    pub inference: InferenceConfig,
+    /// Logging.
+    pub log: LogConfig,
+}
+
+/// `[server]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    /// HTTP listen address.
+    pub http_addr: SocketAddr,
+    /// gRPC listen address.
+    pub grpc_addr: SocketAddr,
+    /// Per-request time limit, seconds.
+    pub request_timeout_s: u64,
+    /// Grace period for in-flight requests at shutdown, seconds.
+    pub shutdown_grace_s: u64,
+    /// Allow a non-loopback listener although there is no authentication.
+    pub allow_remote_without_auth: bool,
+}
+
+/// `[storage]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StorageConfig {
+    /// `sqlite://...` or `postgres://...`.
+    pub database_url: String,
+    /// Root of the local blob store.
+    pub blob_dir: PathBuf,
+    /// Database pool size.
+    pub max_connections: u32,
+    /// Sweeper period, seconds.
+    pub sweep_interval_s: u64,
+    /// Minimum age of a blob before the sweeper may remove it, seconds.
+    pub orphan_grace_s: u64,
+}
+
+/// `[limits]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// Largest encoded image, bytes.
+    pub max_image_bytes: usize,
+    /// Largest width, pixels.
+    pub max_image_width: u32,
+    /// Largest height, pixels.
+    pub max_image_height: u32,
+    /// Largest width × height.
+    pub max_image_pixels: u64,
+    /// Most items in one batch.
+    pub max_batch_items: usize,
+    /// Largest HTTP batch body, bytes.
+    pub max_batch_bytes: usize,
+}
+
+/// `[inference]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InferenceConfig {
+    /// Path of the ONNX Runtime shared library; empty means `ORT_DYLIB_PATH`.
+    pub ort_dylib_path: String,
+}
+
+/// `[log]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogConfig {
+    /// tracing-subscriber filter directives.
+    pub filter: String,
+    /// `text` or `json`.
+    pub format: LogFormat,
+}
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// A configuration that cannot be used, with the key at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read or is not TOML.
+    #[error("config file {path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// A key is unknown, mistyped or out of range.
+    #[error("config key `{key}`{source_hint}: {message}")]
+    Key {
+        /// Dotted key, e.g. `limits.max_image_bytes`.
+        key: String,
+        /// Where the value came from, e.g. " (from CHANGEDET__LIMITS__MAX_IMAGE_BYTES)".
+        source_hint: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn key_error(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
+    ConfigError::Key { key: key.into(), source_hint: String::new(), message: message.into() }
+}
+
+impl Config {
+    /// Defaults, overridden by `file` (if any) and by the process environment.
+    pub fn load(file: Option<&Path>) -> Result<Self, ConfigError> {
+        Self::load_from(file, std::env::vars())
+    }
+
+    /// Like [`Config::load`] with an explicit environment (for tests).
+    pub fn load_from(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, ConfigError> {
+        let mut table: Table = DEFAULTS.parse().expect("embedded defaults are valid TOML");
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| ConfigError::File { path: path.to_owned(), message: e.to_string() })?;
+            let overrides: Table = text.parse().map_err(|e: toml::de::Error| ConfigError::File {
+                path: path.to_owned(),
+                message: e.message().to_owned(),
+            })?;
+            merge_file(&mut table, overrides)?;
+        }
+        let mut env: Vec<(String, String)> = env.into_iter().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect();
+        env.sort();
+        for (name, raw) in env {
+            apply_env(&mut table, &name, &raw)?;
+        }
+        let config: Config = serde_path_to_error::deserialize(Value::Table(table))
+            .map_err(|e| key_error(e.path().to_string(), e.inner().to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The embedded defaults alone.
+    pub fn defaults() -> Self {
+        Self::load_from(None, std::iter::empty()).expect("embedded defaults are valid")
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let limits = &self.limits;
+        let positive = [
+            ("limits.max_image_bytes", limits.max_image_bytes as u64),
+            ("limits.max_image_width", u64::from(limits.max_image_width)),
+            ("limits.max_image_height", u64::from(limits.max_image_height)),
+            ("limits.max_image_pixels", limits.max_image_pixels),
+            ("limits.max_batch_items", limits.max_batch_items as u64),
+            ("limits.max_batch_bytes", limits.max_batch_bytes as u64),
+            ("storage.max_connections", u64::from(self.storage.max_connections)),
+            ("storage.sweep_interval_s", self.storage.sweep_interval_s),
+            ("server.request_timeout_s", self.server.request_timeout_s),
+        ];
+        if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(key_error(*key, "must be greater than 0"));
+        }
+        if limits.max_image_bytes > 1 << 30 {
+            return Err(key_error("limits.max_image_bytes", "must be at most 1 GiB"));
+        }
+        if limits.max_batch_bytes < limits.max_image_bytes {
+            return Err(key_error("limits.max_batch_bytes", "must be at least limits.max_image_bytes"));
+        }
+        let url = &self.storage.database_url;
+        if !(url.starts_with("sqlite:") || url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+            return Err(key_error("storage.database_url", "must start with sqlite:, postgres:// or postgresql://"));
+        }
+        self.pairing.validate("pairing.").map_err(|e| key_error(e.field, e.message))?;
+        if !self.server.allow_remote_without_auth {
+            for (key, addr) in
+                [("server.http_addr", self.server.http_addr), ("server.grpc_addr", self.server.grpc_addr)]
+            {
+                if !addr.ip().is_loopback() {
+                    return Err(key_error(
+                        key,
+                        format!("{addr} is not a loopback address and there is no authentication yet; set server.allow_remote_without_auth = true to accept that"),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn merge_file(base: &mut Table, overrides: Table) -> Result<(), ConfigError> {
+    for (section, value) in overrides {
+        let Some(Value::Table(base_section)) = base.get_mut(&section) else {
+            return Err(key_error(section, "unknown section"));
+        };
+        let Value::Table(entries) = value else {
+            return Err(key_error(section, "must be a table"));
+        };
+        for (key, value) in entries {
+            let dotted = format!("{section}.{key}");
+            let Some(default) = base_section.get(&key) else {
+                return Err(key_error(dotted, "unknown key"));
+            };
+            let value = match (default, value) {
+                (Value::Float(_), Value::Integer(i)) => Value::Float(i as f64),
+                (d, v) if d.same_type(&v) => v,
+                (d, v) => {
+                    return Err(key_error(dotted, format!("expected {}, got {}", d.type_str(), v.type_str())));
+                }
+            };
+            base_section.insert(key, value);
+        }
+    }
+    Ok(())
+}
+
+fn apply_env(base: &mut Table, name: &str, raw: &str) -> Result<(), ConfigError> {
+    let hint = format!(" (from {name})");
+    let fail = |key: String, message: String| ConfigError::Key { key, source_hint: hint.clone(), message };
+    let rest = &name[ENV_PREFIX.len()..];
+    let Some((section, key)) = rest.split_once("__") else {
+        return Err(fail(rest.to_lowercase(), "expected CHANGEDET__SECTION__KEY".into()));
+    };
+    let (section, key) = (section.to_lowercase(), key.to_lowercase());
+    let dotted = format!("{section}.{key}");
+    let Some(default) = base.get(&section).and_then(|s| s.get(&key)) else {
+        return Err(fail(dotted, "unknown key".into()));
+    };
+    let value = match default {
+        Value::String(_) => Value::String(raw.to_owned()),
+        Value::Integer(_) => Value::Integer(
+            raw.trim().parse().map_err(|_| fail(dotted.clone(), format!("expected an integer, got {raw:?}")))?,
+        ),
+        Value::Float(_) => Value::Float(
+            raw.trim().parse().map_err(|_| fail(dotted.clone(), format!("expected a number, got {raw:?}")))?,
+        ),
+        Value::Boolean(_) => Value::Boolean(
+            raw.trim().parse().map_err(|_| fail(dotted.clone(), format!("expected true or false, got {raw:?}")))?,
+        ),
+        other => return Err(fail(dotted, format!("cannot be set from the environment ({})", other.type_str()))),
+    };
+    if let Some(Value::Table(section)) = base.get_mut(&section) {
+        section.insert(key, value);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn defaults_load_and_match_the_documented_values() {
+        let c = Config::defaults();
+        assert_eq!(c.server.http_addr.port(), 8080);
+        assert_eq!(c.server.grpc_addr.port(), 50051);
+        assert_eq!(c.pairing, PairingParams::default());
+        assert_eq!(c.storage.database_url, "sqlite://data/changedet.db");
+    }
+
+    #[test]
+    fn file_then_environment_override_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "[pairing]\nmax_distance_m = 2\nsequence_half_length = 5\n").unwrap();
+        let c =
+            Config::load_from(Some(&path), env(&[("CHANGEDET__PAIRING__SEQUENCE_HALF_LENGTH", "3"), ("OTHER", "x")]))
+                .unwrap();
+        assert_eq!(c.pairing.max_distance_m, 2.0);
+        assert_eq!(c.pairing.sequence_half_length, 3);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let err = Config::load_from(None, env(&[("CHANGEDET__LIMITS__MAX_IMAGE_BYTES", "lots")])).unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.contains("limits.max_image_bytes") && text.contains("CHANGEDET__LIMITS__MAX_IMAGE_BYTES"),
+            "{text}"
+        );
+        let err = Config::load_from(None, env(&[("CHANGEDET__PAIRING__MAX_YAW", "1")])).unwrap_err();
+        assert!(err.to_string().contains("pairing.max_yaw"), "{err}");
+        let err = Config::load_from(None, env(&[("CHANGEDET__SERVER__HTTP_ADDR", "nowhere")])).unwrap_err();
+        assert!(err.to_string().contains("server.http_addr"), "{err}");
+        let err = Config::load_from(None, env(&[("CHANGEDET__PAIRING__MAX_YAW_DEG", "400")])).unwrap_err();
+        assert!(err.to_string().contains("pairing.max_yaw_deg"), "{err}");
+    }
+
+    #[test]
+    fn file_with_unknown_key_or_wrong_type_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "[limits]\nmax_image_byte = 1\n").unwrap();
+        assert!(Config::load_from(Some(&path), env(&[])).unwrap_err().to_string().contains("limits.max_image_byte"));
+        std::fs::write(&path, "[limits]\nmax_image_bytes = \"big\"\n").unwrap();
+        assert!(Config::load_from(Some(&path), env(&[])).unwrap_err().to_string().contains("expected integer"));
+    }
+
+    #[test]
+    fn remote_listener_needs_an_explicit_opt_in() {
+        let e = env(&[("CHANGEDET__SERVER__HTTP_ADDR", "0.0.0.0:8080")]);
+        assert!(Config::load_from(None, e.clone()).unwrap_err().to_string().contains("server.http_addr"));
+        let mut ok = e;
+        ok.push(("CHANGEDET__SERVER__ALLOW_REMOTE_WITHOUT_AUTH".into(), "true".into()));
+        assert!(Config::load_from(None, ok).is_ok());
+    }
+}

@@ -1,0 +1,30 @@
+//! Domain types of the reference map: sites, runs, references and poses.
+//!
+//! Plain data with its validation rules and nothing else: no I/O, no async, no
+//! transport or database types, so that the HTTP and gRPC adapters, storage and
+//! the pose index all speak the same language and validate input the same way.
+
+mod ids;
+mod pose;
+mod reference;
+
+pub use ids::{RunId, SiteId};
+pub use pose::{angle_difference, normalize_yaw, Pose, MAX_COORDINATE_M};
+pub use reference::{ImageFormat, NewReference, Reference, ReferenceId, Run, Site};
+
+/// A rule that input broke, with the offending field named.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct Invalid {
+    /// The field (or dotted path) that is wrong, as the caller spelled it.
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+impl Invalid {
+    /// A violation of `field`.
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { field: field.into(), message: message.into() }
+    }
+}

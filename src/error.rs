@@ -1,0 +1,172 @@
+//! The one error type of the service layer and its mapping onto HTTP statuses
+//! and gRPC codes.
+//!
+//! Both adapters convert with [`Error::http_status`] and [`Error::grpc_code`];
+//! the matches have no wildcard arm, so a new case cannot be added without
+//! deciding how each protocol reports it. Internal errors are logged with their
+//! cause and answered with a generic message: 5xx never leaks internals.
+
+use crate::domain::Invalid;
+
+/// Everything a use case can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A field of the request breaks a rule.
+    #[error("invalid {0}")]
+    InvalidArgument(#[from] Invalid),
+    /// The request body is not what the endpoint takes (missing part,
+    /// malformed JSON, wrong content type).
+    #[error("malformed request: {0}")]
+    MalformedRequest(String),
+    /// The image bytes are not a PNG or JPEG that decodes.
+    #[error("image does not decode: {0}")]
+    BadImage(String),
+    /// The image's encoding is neither PNG nor JPEG.
+    #[error("unsupported image format: {0}; send PNG or JPEG")]
+    UnsupportedImageFormat(String),
+    /// The request's content type is not what the endpoint takes.
+    #[error("unsupported content type: {0}")]
+    UnsupportedMediaType(String),
+    /// A body, message or image exceeds a configured byte limit.
+    #[error("{what} exceeds the limit of {limit} bytes")]
+    PayloadTooLarge {
+        /// What was too large, e.g. "image of 17000000 bytes".
+        what: String,
+        /// The configured limit.
+        limit: usize,
+    },
+    /// The image's declared dimensions exceed the configured limits.
+    #[error("image is {width}x{height} pixels, over the limit of {limit}")]
+    ImageTooLarge {
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// The limit that was broken, in words.
+        limit: String,
+    },
+    /// The named thing does not exist.
+    #[error("{0} not found")]
+    NotFound(String),
+    /// The thing to create exists already.
+    #[error("{0} already exists")]
+    AlreadyExists(String),
+    /// A batch holds more items than allowed.
+    #[error("batch has more than {limit} items")]
+    TooManyItems {
+        /// The configured limit.
+        limit: usize,
+    },
+    /// No reference of the site can be paired with the live pose.
+    #[error("no reference can be paired with the pose: {0}")]
+    NoReference(String),
+    /// A dependency (database, models) is not available now.
+    #[error("service unavailable: {0}")]
+    Unavailable(String),
+    /// A bug or an infrastructure failure; the cause is logged, not returned.
+    #[error("internal error")]
+    Internal(#[source] anyhow::Error),
+}
+
+/// Result of a use case.
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// Wraps an infrastructure failure.
+    pub fn internal(cause: impl Into<anyhow::Error>) -> Self {
+        Self::Internal(cause.into())
+    }
+
+    /// A stable, machine-readable name of the case, used in error bodies.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Self::InvalidArgument(_) => "invalid_argument",
+            Self::MalformedRequest(_) => "malformed_request",
+            Self::BadImage(_) => "bad_image",
+            Self::UnsupportedImageFormat(_) => "unsupported_image_format",
+            Self::UnsupportedMediaType(_) => "unsupported_media_type",
+            Self::PayloadTooLarge { .. } => "payload_too_large",
+            Self::ImageTooLarge { .. } => "image_too_large",
+            Self::NotFound(_) => "not_found",
+            Self::AlreadyExists(_) => "already_exists",
+            Self::TooManyItems { .. } => "too_many_items",
+            Self::NoReference(_) => "no_reference",
+            Self::Unavailable(_) => "unavailable",
+            Self::Internal(_) => "internal",
+        }
+    }
+
+    /// The HTTP status of the case.
+    pub fn http_status(&self) -> http::StatusCode {
+        use http::StatusCode as S;
+        match self {
+            Self::InvalidArgument(_) | Self::MalformedRequest(_) => S::BAD_REQUEST,
+            Self::BadImage(_) => S::UNPROCESSABLE_ENTITY,
+            Self::UnsupportedImageFormat(_) | Self::UnsupportedMediaType(_) => S::UNSUPPORTED_MEDIA_TYPE,
+            Self::PayloadTooLarge { .. } | Self::ImageTooLarge { .. } | Self::TooManyItems { .. } => {
+                S::PAYLOAD_TOO_LARGE
+            }
+            Self::NotFound(_) => S::NOT_FOUND,
+            Self::AlreadyExists(_) => S::CONFLICT,
+            Self::NoReference(_) => S::UNPROCESSABLE_ENTITY,
+            Self::Unavailable(_) => S::SERVICE_UNAVAILABLE,
+            Self::Internal(_) => S::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The gRPC code of the case.
+    pub fn grpc_code(&self) -> tonic::Code {
+        use tonic::Code as C;
+        match self {
+            Self::InvalidArgument(_)
+            | Self::MalformedRequest(_)
+            | Self::BadImage(_)
+            | Self::UnsupportedImageFormat(_)
+            | Self::UnsupportedMediaType(_)
+            | Self::ImageTooLarge { .. } => C::InvalidArgument,
+            Self::PayloadTooLarge { .. } | Self::TooManyItems { .. } => C::ResourceExhausted,
+            Self::NotFound(_) => C::NotFound,
+            Self::AlreadyExists(_) => C::AlreadyExists,
+            Self::NoReference(_) => C::FailedPrecondition,
+            Self::Unavailable(_) => C::Unavailable,
+            Self::Internal(_) => C::Internal,
+        }
+    }
+
+    /// The message for the client: the case in words, never an internal cause.
+    pub fn public_message(&self) -> String {
+        if let Self::Internal(cause) = self {
+            tracing::error!(error = ?cause, "internal error");
+        }
+        self.to_string()
+    }
+}
+
+impl From<sqlx::Error> for Error {
+    fn from(e: sqlx::Error) -> Self {
+        match e {
+            sqlx::Error::PoolTimedOut => Self::Unavailable("database connection pool exhausted".into()),
+            other => Self::internal(other),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_hide_their_cause() {
+        let e = Error::internal(anyhow::anyhow!("password=hunter2 at db:5432"));
+        assert_eq!(e.public_message(), "internal error");
+        assert_eq!(e.http_status(), http::StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(e.grpc_code(), tonic::Code::Internal);
+    }
+
+    #[test]
+    fn messages_name_what_was_wrong() {
+        let e = Error::from(Invalid::new("pose.x", "must be a finite number, got NaN"));
+        assert_eq!(e.public_message(), "invalid pose.x: must be a finite number, got NaN");
+        assert_eq!((e.http_status().as_u16(), e.grpc_code()), (400, tonic::Code::InvalidArgument));
+    }
+}

@@ -1,0 +1,78 @@
+//! Conversions between protocol messages and domain or service types.
+
+use super::pb;
+use crate::domain::{Reference, Run, Site};
+use crate::error::Error;
+use crate::service::{ItemOutcome, PairedReference, RegisterInput};
+
+impl From<Error> for tonic::Status {
+    fn from(e: Error) -> Self {
+        tonic::Status::new(e.grpc_code(), e.public_message())
+    }
+}
+
+pub fn site(s: Site) -> pb::Site {
+    pb::Site {
+        id: s.id.to_string(),
+        name: s.name,
+        created_at: s.created_at.to_rfc3339(),
+        reference_count: s.reference_count,
+    }
+}
+
+pub fn reference(r: Reference) -> pb::Reference {
+    pb::Reference {
+        id: r.id.to_string(),
+        site_id: r.site.to_string(),
+        run_id: r.run.to_string(),
+        index: r.index,
+        pose: Some(pb::Pose { x: r.pose.x, y: r.pose.y, yaw: r.pose.yaw }),
+        captured_at: r.captured_at.to_rfc3339(),
+        width: r.width,
+        height: r.height,
+        format: r.format.as_str().to_owned(),
+        blob_key: r.blob_key,
+    }
+}
+
+pub fn run(r: Run) -> pb::Run {
+    pb::Run {
+        site_id: r.site.to_string(),
+        run_id: r.id.to_string(),
+        reference_count: r.reference_count,
+        first_index: r.first_index,
+        last_index: r.last_index,
+    }
+}
+
+pub fn pose(p: Option<pb::Pose>) -> Option<(f64, f64, f64)> {
+    p.map(|p| (p.x, p.y, p.yaw))
+}
+
+pub fn register_input(m: pb::RegisterReferenceRequest) -> RegisterInput {
+    RegisterInput {
+        run_id: m.run_id,
+        index: m.index,
+        pose: pose(m.pose),
+        captured_at: m.captured_at,
+        image: m.image.into(),
+    }
+}
+
+pub fn paired(p: PairedReference) -> pb::PairedReference {
+    pb::PairedReference {
+        reference: Some(reference(p.reference)),
+        distance_m: p.distance_m,
+        yaw_difference_deg: p.yaw_difference_deg,
+    }
+}
+
+pub fn item_result(o: ItemOutcome) -> pb::ItemResult {
+    let outcome = match o.result {
+        Ok(r) => pb::item_result::Outcome::Reference(reference(r)),
+        Err(e) => {
+            pb::item_result::Outcome::Error(pb::ItemError { code: e.code().to_owned(), message: e.public_message() })
+        }
+    };
+    pb::ItemResult { position: o.position, outcome: Some(outcome) }
+}

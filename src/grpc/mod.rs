@@ -1,0 +1,50 @@
+//! The gRPC adapter (tonic): the `changedet.v1.ReferenceMap` service over the
+//! same use cases as HTTP, plus `grpc.health.v1` and reflection (v1 and
+//! v1alpha, so `grpcurl` works without the proto files).
+
+mod convert;
+mod reference_map;
+
+use tonic::service::Routes;
+
+use crate::service::Service;
+
+/// The generated protocol types.
+pub mod pb {
+    #![allow(missing_docs, clippy::all, clippy::pedantic)]
+    tonic::include_proto!("changedet.v1");
+
+    /// The encoded file descriptor set, for reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("changedet_descriptor");
+}
+
+pub use reference_map::ReferenceMapApi;
+
+/// Room for the other fields of a registration message around its image.
+const MESSAGE_OVERHEAD: usize = 64 * 1024;
+
+/// Every gRPC service of the server, and the health reporter to flip when
+/// readiness changes.
+pub async fn routes(service: Service) -> anyhow::Result<(Routes, tonic_health::server::HealthReporter)> {
+    let limit = service.limits().max_image_bytes + MESSAGE_OVERHEAD;
+    let api = pb::reference_map_server::ReferenceMapServer::new(ReferenceMapApi::new(service))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let (reporter, health) = tonic_health::server::health_reporter();
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let routes = Routes::new(api).add_service(health).add_service(reflection_v1).add_service(reflection_v1alpha);
+    Ok((routes, reporter))
+}
+
+/// Marks the reference map service (and the server as a whole) serving.
+pub async fn set_serving(reporter: &tonic_health::server::HealthReporter) {
+    reporter.set_serving::<pb::reference_map_server::ReferenceMapServer<ReferenceMapApi>>().await;
+    reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+}

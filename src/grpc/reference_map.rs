@@ -1,0 +1,163 @@
+//! `changedet.v1.ReferenceMap`: each method calls one use case.
+
+use tokio_stream::StreamExt;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert;
+use super::pb;
+use super::pb::reference_map_server::ReferenceMap;
+use crate::error::Error;
+use crate::service::{Batch, Caller, PairingOverrides, Service};
+
+/// The gRPC face of the reference map.
+pub struct ReferenceMapApi {
+    service: Service,
+}
+
+impl ReferenceMapApi {
+    /// Serves `service`.
+    pub fn new(service: Service) -> Self {
+        Self { service }
+    }
+}
+
+type Reply<T> = Result<Response<T>, Status>;
+
+fn optional(limit: u32) -> Option<u32> {
+    (limit != 0).then_some(limit)
+}
+
+#[tonic::async_trait]
+impl ReferenceMap for ReferenceMapApi {
+    async fn create_site(&self, request: Request<pb::CreateSiteRequest>) -> Reply<pb::Site> {
+        let m = request.into_inner();
+        let site = self.service.create_site(&Caller::anonymous(), &m.id, &m.name).await?;
+        Ok(Response::new(convert::site(site)))
+    }
+
+    async fn get_site(&self, request: Request<pb::GetSiteRequest>) -> Reply<pb::Site> {
+        let site = self.service.get_site(&Caller::anonymous(), &request.into_inner().site_id).await?;
+        Ok(Response::new(convert::site(site)))
+    }
+
+    async fn list_sites(&self, _request: Request<pb::ListSitesRequest>) -> Reply<pb::ListSitesResponse> {
+        let sites = self.service.list_sites(&Caller::anonymous()).await?;
+        Ok(Response::new(pb::ListSitesResponse { sites: sites.into_iter().map(convert::site).collect() }))
+    }
+
+    async fn register_reference(
+        &self,
+        request: Request<pb::RegisterReferenceRequest>,
+    ) -> Reply<pb::RegisterReferenceResponse> {
+        let m = request.into_inner();
+        let site = m.site_id.clone();
+        let reference =
+            self.service.register_reference(&Caller::anonymous(), &site, convert::register_input(m)).await?;
+        Ok(Response::new(pb::RegisterReferenceResponse { reference: Some(convert::reference(reference)) }))
+    }
+
+    async fn register_references(
+        &self,
+        request: Request<Streaming<pb::RegisterReferenceRequest>>,
+    ) -> Reply<pb::RegisterReferencesResponse> {
+        let caller = Caller::anonymous();
+        let mut stream = request.into_inner();
+        let Some(first) = stream.next().await.transpose()? else {
+            return Err(Error::MalformedRequest("the stream holds no registration".into()).into());
+        };
+        let site = first.site_id.clone();
+        let mut batch = Batch::start(&self.service, &caller, &site)?;
+        let mut next = Some(first);
+        while let Some(m) = next.take() {
+            let item = if m.site_id == site {
+                Ok(convert::register_input(m))
+            } else {
+                Err(Error::from(crate::domain::Invalid::new(
+                    "site_id",
+                    format!("every item of a stream must name site {site}, got {:?}", m.site_id),
+                )))
+            };
+            batch.add(item).await;
+            next = stream.next().await.transpose()?;
+        }
+        let results: Vec<pb::ItemResult> = batch.finish().into_iter().map(convert::item_result).collect();
+        let registered =
+            results.iter().filter(|r| matches!(r.outcome, Some(pb::item_result::Outcome::Reference(_)))).count() as u32;
+        Ok(Response::new(pb::RegisterReferencesResponse {
+            failed: results.len() as u32 - registered,
+            registered,
+            results,
+        }))
+    }
+
+    async fn list_references(&self, request: Request<pb::ListReferencesRequest>) -> Reply<pb::ListReferencesResponse> {
+        let m = request.into_inner();
+        let (references, next) = self
+            .service
+            .list_references(&Caller::anonymous(), &m.site_id, Some(&m.run_id), Some(&m.page_token), optional(m.limit))
+            .await?;
+        Ok(Response::new(pb::ListReferencesResponse {
+            references: references.into_iter().map(convert::reference).collect(),
+            next_page_token: next.unwrap_or_default(),
+        }))
+    }
+
+    async fn query_references(
+        &self,
+        request: Request<pb::QueryReferencesRequest>,
+    ) -> Reply<pb::QueryReferencesResponse> {
+        let m = request.into_inner();
+        let found = self
+            .service
+            .query_references(&Caller::anonymous(), &m.site_id, (m.x, m.y), m.radius_m, optional(m.limit))
+            .await?;
+        Ok(Response::new(pb::QueryReferencesResponse {
+            references: found
+                .into_iter()
+                .map(|n| pb::NearbyReference {
+                    reference: Some(convert::reference(n.reference)),
+                    distance_m: n.distance_m,
+                })
+                .collect(),
+        }))
+    }
+
+    async fn get_reference_image(&self, request: Request<pb::GetReferenceImageRequest>) -> Reply<pb::ReferenceImage> {
+        let m = request.into_inner();
+        let (reference, bytes) =
+            self.service.reference_image(&Caller::anonymous(), &m.site_id, &m.reference_id).await?;
+        Ok(Response::new(pb::ReferenceImage {
+            content_type: reference.format.content_type().to_owned(),
+            reference: Some(convert::reference(reference)),
+            image: bytes.to_vec(),
+        }))
+    }
+
+    async fn list_runs(&self, request: Request<pb::ListRunsRequest>) -> Reply<pb::ListRunsResponse> {
+        let runs = self.service.list_runs(&Caller::anonymous(), &request.into_inner().site_id).await?;
+        Ok(Response::new(pb::ListRunsResponse { runs: runs.into_iter().map(convert::run).collect() }))
+    }
+
+    async fn delete_run(&self, request: Request<pb::DeleteRunRequest>) -> Reply<pb::DeleteRunResponse> {
+        let m = request.into_inner();
+        let deleted = self.service.delete_run(&Caller::anonymous(), &m.site_id, &m.run_id).await?;
+        Ok(Response::new(pb::DeleteRunResponse { deleted }))
+    }
+
+    async fn pair(&self, request: Request<pb::PairRequest>) -> Reply<pb::PairResponse> {
+        let m = request.into_inner();
+        let options = m.options.unwrap_or_default();
+        let overrides = PairingOverrides {
+            max_yaw_deg: options.max_yaw_deg,
+            max_distance_m: options.max_distance_m,
+            max_yaw_gate_deg: options.max_yaw_gate_deg,
+            sequence_half_length: options.sequence_half_length,
+        };
+        let outcome = self.service.pair(&Caller::anonymous(), &m.site_id, convert::pose(m.pose), &overrides).await?;
+        Ok(Response::new(pb::PairResponse {
+            matched: Some(convert::paired(outcome.matched)),
+            rule: outcome.rule.as_str().to_owned(),
+            sequence: outcome.sequence.into_iter().map(convert::paired).collect(),
+        }))
+    }
+}

@@ -1,0 +1,184 @@
+//! The HTTP handlers: each reads the request, calls one use case and shapes
+//! the answer. No rule of the API lives here.
+
+use axum::extract::{Path, Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use super::dto::*;
+use super::error::{ApiJson, ApiMultipart, ErrorBody};
+use super::multipart::{read_items, read_single};
+use super::AppState;
+use crate::error::Result;
+use crate::service::{Batch, Caller};
+
+/// Create a site.
+#[utoipa::path(post, path = "/v1/sites", request_body = CreateSiteDto, tag = "sites",
+    responses((status = 201, body = SiteDto), (status = 400, body = ErrorBody), (status = 409, body = ErrorBody)))]
+pub async fn create_site(
+    State(app): State<AppState>,
+    ApiJson(body): ApiJson<CreateSiteDto>,
+) -> Result<(StatusCode, Json<SiteDto>)> {
+    let site = app.service.create_site(&Caller::anonymous(), &body.id, &body.name).await?;
+    Ok((StatusCode::CREATED, Json(site.into())))
+}
+
+/// List sites.
+#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = SitesDto)))]
+pub async fn list_sites(State(app): State<AppState>) -> Result<Json<SitesDto>> {
+    let sites = app.service.list_sites(&Caller::anonymous()).await?;
+    Ok(Json(SitesDto { sites: sites.into_iter().map(Into::into).collect() }))
+}
+
+/// Get a site.
+#[utoipa::path(get, path = "/v1/sites/{site_id}", tag = "sites",
+    responses((status = 200, body = SiteDto), (status = 404, body = ErrorBody)))]
+pub async fn get_site(State(app): State<AppState>, Path(site_id): Path<String>) -> Result<Json<SiteDto>> {
+    Ok(Json(app.service.get_site(&Caller::anonymous(), &site_id).await?.into()))
+}
+
+/// Register one reference: multipart with a JSON `metadata` part
+/// (`run_id`, `index`, `pose`, `captured_at`) and an `image` part (PNG or JPEG).
+#[utoipa::path(post, path = "/v1/sites/{site_id}/references", tag = "references",
+    request_body(content_type = "multipart/form-data", description = "parts `metadata` (JSON) then `image`"),
+    responses((status = 201, body = ReferenceDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn register_reference(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    ApiMultipart(form): ApiMultipart,
+) -> Result<(StatusCode, Json<ReferenceDto>)> {
+    let limits = app.service.limits();
+    let input = read_single(form, limits.max_image_bytes, super::single_body_limit(limits)).await?;
+    let reference = app.service.register_reference(&Caller::anonymous(), &site_id, input).await?;
+    Ok((StatusCode::CREATED, Json(reference.into())))
+}
+
+/// Register many references: `metadata` and `image` parts repeated in pairs.
+/// Each item is stored on its own and gets its own result.
+#[utoipa::path(post, path = "/v1/sites/{site_id}/references/batch", tag = "references",
+    request_body(content_type = "multipart/form-data", description = "pairs of parts `metadata` (JSON) then `image`"),
+    responses((status = 200, body = BatchDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 413, body = ErrorBody)))]
+pub async fn register_batch(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    ApiMultipart(form): ApiMultipart,
+) -> Result<Json<BatchDto>> {
+    let caller = Caller::anonymous();
+    let limits = app.service.limits().clone();
+    let batch = tokio::sync::Mutex::new(Batch::start(&app.service, &caller, &site_id)?);
+    let shared = &batch;
+    read_items(form, limits.max_image_bytes, limits.max_batch_bytes, |item| async move {
+        shared.lock().await.add(item).await;
+    })
+    .await?;
+    Ok(Json(batch.into_inner().finish().into()))
+}
+
+/// Filters of a reference listing.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// Only this run.
+    run_id: Option<String>,
+    /// At most this many (default 100, at most 1000).
+    limit: Option<u32>,
+    /// From a previous page's `next_page_token`.
+    page_token: Option<String>,
+}
+
+/// List references by site and run, in (run, index) order.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/references", tag = "references", params(ListQuery),
+    responses((status = 200, body = ReferencesDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn list_references(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    Query(q): Query<ListQuery>,
+) -> Result<Json<ReferencesDto>> {
+    let (references, next) = app
+        .service
+        .list_references(&Caller::anonymous(), &site_id, q.run_id.as_deref(), q.page_token.as_deref(), q.limit)
+        .await?;
+    Ok(Json(ReferencesDto { references: references.into_iter().map(Into::into).collect(), next_page_token: next }))
+}
+
+/// A radius query.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct NearQuery {
+    /// Metres.
+    x: f64,
+    /// Metres.
+    y: f64,
+    /// Metres, at most 1000.
+    radius_m: f64,
+    /// At most this many (default 100, at most 1000).
+    limit: Option<u32>,
+}
+
+/// References within a radius of a position, nearest first.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/references/near", tag = "references", params(NearQuery),
+    responses((status = 200, body = NearbyListDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn query_references(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    Query(q): Query<NearQuery>,
+) -> Result<Json<NearbyListDto>> {
+    let found = app.service.query_references(&Caller::anonymous(), &site_id, (q.x, q.y), q.radius_m, q.limit).await?;
+    Ok(Json(NearbyListDto { references: found.into_iter().map(Into::into).collect() }))
+}
+
+/// One reference's metadata.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/references/{reference_id}", tag = "references",
+    responses((status = 200, body = ReferenceDto), (status = 404, body = ErrorBody)))]
+pub async fn get_reference(
+    State(app): State<AppState>,
+    Path((site_id, reference_id)): Path<(String, String)>,
+) -> Result<Json<ReferenceDto>> {
+    Ok(Json(app.service.get_reference(&Caller::anonymous(), &site_id, &reference_id).await?.into()))
+}
+
+/// The image of a reference, as registered.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/references/{reference_id}/image", tag = "references",
+    responses((status = 200, content_type = "image/png", description = "the image bytes (PNG or JPEG)"), (status = 404, body = ErrorBody)))]
+pub async fn reference_image(
+    State(app): State<AppState>,
+    Path((site_id, reference_id)): Path<(String, String)>,
+) -> Result<Response> {
+    let (reference, bytes) = app.service.reference_image(&Caller::anonymous(), &site_id, &reference_id).await?;
+    Ok(([(header::CONTENT_TYPE, reference.format.content_type())], bytes).into_response())
+}
+
+/// The runs of a site.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/runs", tag = "references",
+    responses((status = 200, body = RunsDto), (status = 404, body = ErrorBody)))]
+pub async fn list_runs(State(app): State<AppState>, Path(site_id): Path<String>) -> Result<Json<RunsDto>> {
+    let runs = app.service.list_runs(&Caller::anonymous(), &site_id).await?;
+    Ok(Json(RunsDto { runs: runs.into_iter().map(Into::into).collect() }))
+}
+
+/// Delete a run and its references.
+#[utoipa::path(delete, path = "/v1/sites/{site_id}/runs/{run_id}", tag = "references",
+    responses((status = 200, body = DeletedDto), (status = 404, body = ErrorBody)))]
+pub async fn delete_run(
+    State(app): State<AppState>,
+    Path((site_id, run_id)): Path<(String, String)>,
+) -> Result<Json<DeletedDto>> {
+    let deleted = app.service.delete_run(&Caller::anonymous(), &site_id, &run_id).await?;
+    Ok(Json(DeletedDto { deleted }))
+}
+
+/// The reference sequence detection would use for a live pose.
+#[utoipa::path(post, path = "/v1/sites/{site_id}/pair", tag = "pairing", request_body = PairRequestDto,
+    responses((status = 200, body = PairResponseDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn pair(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    ApiJson(body): ApiJson<PairRequestDto>,
+) -> Result<Json<PairResponseDto>> {
+    let outcome = app.service.pair(&Caller::anonymous(), &site_id, Some(body.pose.tuple()), &body.options).await?;
+    Ok(Json(outcome.into()))
+}

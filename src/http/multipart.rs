@@ -1,0 +1,114 @@
+//! Reading registration forms: a JSON `metadata` part and an `image` part,
+//! once for a single registration, repeated (in that order) for a batch.
+
+use axum::extract::multipart::Field;
+use axum::extract::Multipart;
+use bytes::{Bytes, BytesMut};
+
+use super::dto::RegisterMetadataDto;
+use super::error::multipart_error;
+use crate::error::{Error, Result};
+use crate::service::RegisterInput;
+
+/// Reads one part's bytes, refusing it as soon as it passes `limit`.
+async fn read_part(mut field: Field<'_>, what: &str, limit: usize, body_limit: usize) -> Result<Bytes> {
+    let mut buffer = BytesMut::new();
+    while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, body_limit))? {
+        if buffer.len() + chunk.len() > limit {
+            return Err(Error::PayloadTooLarge { what: format!("part `{what}`"), limit });
+        }
+        buffer.extend_from_slice(&chunk);
+    }
+    Ok(buffer.freeze())
+}
+
+fn parse_metadata(bytes: &[u8]) -> Result<RegisterMetadataDto> {
+    serde_json::from_slice(bytes)
+        .map_err(|e| Error::MalformedRequest(format!("part `metadata` is not valid registration JSON: {e}")))
+}
+
+fn input(metadata: RegisterMetadataDto, image: Bytes) -> RegisterInput {
+    RegisterInput {
+        run_id: metadata.run_id,
+        index: metadata.index,
+        pose: Some(metadata.pose.tuple()),
+        captured_at: metadata.captured_at,
+        image,
+    }
+}
+
+/// Largest `metadata` part, bytes.
+const MAX_METADATA_BYTES: usize = 64 * 1024;
+
+/// Reads the items of a registration form, calling `each` as every
+/// (metadata, image) pair completes. A structural fault (unknown part, an
+/// image without metadata, a missing last image) fails the whole form; a bad
+/// metadata JSON is handed to `each` as that item's error.
+pub async fn read_items<F, Fut>(
+    mut form: Multipart,
+    image_limit: usize,
+    body_limit: usize,
+    mut each: F,
+) -> Result<usize>
+where
+    F: FnMut(Result<RegisterInput>) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    let mut pending: Option<Result<RegisterMetadataDto>> = None;
+    let mut items = 0;
+    while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, body_limit))? {
+        let name = field.name().unwrap_or_default().to_owned();
+        match name.as_str() {
+            "metadata" => {
+                if pending.is_some() {
+                    return Err(Error::MalformedRequest(
+                        "part `metadata` follows another `metadata` without an `image` between".into(),
+                    ));
+                }
+                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await?;
+                pending = Some(parse_metadata(&bytes));
+            }
+            "image" => {
+                let metadata = pending
+                    .take()
+                    .ok_or_else(|| Error::MalformedRequest("missing part `metadata` before part `image`".into()))?;
+                let image = read_part(field, "image", image_limit, body_limit).await;
+                let item = match (metadata, image) {
+                    (Ok(metadata), Ok(image)) => Ok(input(metadata, image)),
+                    (_, Err(e @ Error::PayloadTooLarge { .. })) => return Err(e),
+                    (Err(e), _) | (_, Err(e)) => Err(e),
+                };
+                each(item).await;
+                items += 1;
+            }
+            other => {
+                return Err(Error::MalformedRequest(format!(
+                    "unexpected part `{other}`; expected `metadata` and `image`"
+                )))
+            }
+        }
+    }
+    if pending.is_some() {
+        return Err(Error::MalformedRequest("missing part `image` after the last `metadata`".into()));
+    }
+    if items == 0 {
+        return Err(Error::MalformedRequest("missing parts `metadata` and `image`".into()));
+    }
+    Ok(items)
+}
+
+/// Reads exactly one (metadata, image) pair.
+pub async fn read_single(form: Multipart, image_limit: usize, body_limit: usize) -> Result<RegisterInput> {
+    let mut item = None;
+    let count = read_items(form, image_limit, body_limit, |i| {
+        item.get_or_insert(i);
+        std::future::ready(())
+    })
+    .await?;
+    if count > 1 {
+        return Err(Error::MalformedRequest(
+            "one registration takes one `metadata` and one `image`; use /references/batch for more".into(),
+        ));
+    }
+    item.expect("read_items yields at least one item")
+}

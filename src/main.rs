@@ -1,0 +1,50 @@
+//! The `changedet` command line: `serve` runs the server.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use changedet::config::Config;
+use changedet::startup::Application;
+
+#[derive(Parser)]
+#[command(name = "changedet", version, about = "Small object change detection for indoor robots")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve HTTP and gRPC (the default).
+    Serve {
+        /// TOML file overriding the embedded defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command.unwrap_or(Command::Serve { config: None }) {
+        Command::Serve { config } => serve(config),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("changedet: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn serve(config_file: Option<PathBuf>) -> anyhow::Result<()> {
+    let config = Config::load(config_file.as_deref())?;
+    changedet::telemetry::init_tracing(&config.log);
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async {
+        let app = Application::build(config).await?;
+        app.run(changedet::shutdown::signal()).await
+    })
+}

@@ -1,0 +1,119 @@
+//! The use cases of the reference map, shared by the HTTP and gRPC adapters.
+//!
+//! All validation lives here so that both protocols accept and refuse exactly
+//! the same requests. Every method takes the [`Caller`]: authentication is a
+//! later addition, and roles can then be checked here without touching every
+//! handler.
+
+mod batch;
+mod image_check;
+mod pairing;
+mod references;
+mod site_indexes;
+mod sites;
+
+use std::sync::Arc;
+
+use tokio::sync::Semaphore;
+
+pub use batch::{Batch, ItemOutcome};
+pub use image_check::{check_image, CheckedImage};
+pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};
+pub use references::{NearbyReference, RegisterInput};
+
+use crate::config::{LimitsConfig, StorageConfig};
+use crate::error::{Error, Result};
+use crate::index::PairingParams;
+use crate::inference::RuntimeInfo;
+use crate::storage::Storage;
+use site_indexes::SiteIndexes;
+
+/// Who is calling. Today every caller is anonymous; API keys and roles come
+/// with authentication.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    /// A name for logs and, later, for authorisation.
+    pub identity: String,
+}
+
+impl Caller {
+    /// The caller of an unauthenticated request.
+    pub fn anonymous() -> Self {
+        Self { identity: "anonymous".into() }
+    }
+}
+
+/// The application's use cases. Cheap to clone.
+#[derive(Clone)]
+pub struct Service {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    storage: Storage,
+    indexes: SiteIndexes,
+    limits: LimitsConfig,
+    pairing: PairingParams,
+    /// Bounds CPU-heavy work (image decoding) to one task per core.
+    cpu: Semaphore,
+    runtime: RuntimeInfo,
+}
+
+/// What `/readyz` reports.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct Readiness {
+    /// Whether every dependency answers.
+    pub ready: bool,
+    /// "ok" or the database error.
+    pub database: String,
+    /// The ONNX Runtime environment.
+    pub onnxruntime: RuntimeInfo,
+}
+
+impl Service {
+    /// Builds the service over opened storage, loading the pose index from SQL.
+    pub async fn new(
+        storage: Storage,
+        limits: LimitsConfig,
+        pairing: PairingParams,
+        runtime: RuntimeInfo,
+    ) -> anyhow::Result<Self> {
+        let indexes = SiteIndexes::load(&storage.db).await?;
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, cpu: Semaphore::new(cores), runtime }) })
+    }
+
+    /// The configured input limits.
+    pub fn limits(&self) -> &LimitsConfig {
+        &self.inner.limits
+    }
+
+    /// The storage the service writes to.
+    pub fn storage(&self) -> &Storage {
+        &self.inner.storage
+    }
+
+    /// Checks the dependencies.
+    pub async fn readiness(&self) -> Readiness {
+        let database = match self.inner.storage.db.ping().await {
+            Ok(()) => "ok".to_owned(),
+            Err(e) => format!("unavailable: {e}"),
+        };
+        Readiness {
+            ready: database == "ok" && self.inner.runtime.loaded,
+            database,
+            onnxruntime: self.inner.runtime.clone(),
+        }
+    }
+
+    /// Runs CPU-heavy work on the blocking pool, at most one task per core.
+    async fn run_cpu<T: Send + 'static>(&self, work: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
+        let _permit = self.inner.cpu.acquire().await.map_err(Error::internal)?;
+        tokio::task::spawn_blocking(work).await.map_err(Error::internal)?
+    }
+
+    /// Removes unreferenced blobs older than the grace period.
+    pub async fn sweep(&self, config: &StorageConfig) -> anyhow::Result<usize> {
+        self.inner.storage.sweep_orphans(std::time::Duration::from_secs(config.orphan_grace_s)).await
+    }
+}

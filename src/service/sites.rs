@@ -1,0 +1,39 @@
+//! Use cases on sites.
+
+use super::{Caller, Service};
+use crate::domain::{Invalid, Site, SiteId};
+use crate::error::{Error, Result};
+
+const MAX_SITE_NAME_LEN: usize = 200;
+
+impl Service {
+    /// Creates a site.
+    pub async fn create_site(&self, caller: &Caller, id: &str, name: &str) -> Result<Site> {
+        let id = SiteId::parse(id)?;
+        let name = name.trim();
+        if name.chars().count() > MAX_SITE_NAME_LEN {
+            return Err(Invalid::new("name", format!("must be at most {MAX_SITE_NAME_LEN} characters")).into());
+        }
+        let site = Site {
+            name: if name.is_empty() { id.to_string() } else { name.to_owned() },
+            id,
+            created_at: chrono::Utc::now(),
+            reference_count: 0,
+        };
+        self.inner.storage.db.insert_site(&site).await?;
+        self.inner.indexes.add_site(site.id.clone());
+        tracing::info!(caller = %caller.identity, site = %site.id, "site created");
+        Ok(site)
+    }
+
+    /// One site.
+    pub async fn get_site(&self, _caller: &Caller, id: &str) -> Result<Site> {
+        let id = SiteId::parse(id)?;
+        self.inner.storage.db.get_site(&id).await?.ok_or_else(|| Error::NotFound(format!("site {id}")))
+    }
+
+    /// Every site.
+    pub async fn list_sites(&self, _caller: &Caller) -> Result<Vec<Site>> {
+        self.inner.storage.db.list_sites().await
+    }
+}

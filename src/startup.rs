@@ -1,0 +1,125 @@
+//! Building and running the server: load the runtime, open storage, build the
+//! service, bind both listeners, then serve until told to stop.
+//!
+//! Listeners are bound in [`Application::build`], before serving, so that a
+//! port conflict fails the start and tests can bind port 0 and read the
+//! addresses back.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::config::Config;
+use crate::inference::init_runtime;
+use crate::service::Service;
+use crate::storage::Storage;
+use crate::telemetry::Metrics;
+
+/// A server with its listeners bound, ready to run.
+pub struct Application {
+    config: Config,
+    service: Service,
+    http: TcpListener,
+    grpc: TcpListener,
+}
+
+impl Application {
+    /// Loads ONNX Runtime, opens and migrates storage, rebuilds the pose index
+    /// and binds both listeners.
+    pub async fn build(config: Config) -> anyhow::Result<Self> {
+        let runtime = init_runtime(&config.inference).map_err(anyhow::Error::msg)?;
+        let storage = Storage::open(&config.storage).await?;
+        let service = Service::new(storage, config.limits.clone(), config.pairing, runtime).await?;
+        let http = TcpListener::bind(config.server.http_addr)
+            .await
+            .with_context(|| format!("binding HTTP on {}", config.server.http_addr))?;
+        let grpc = TcpListener::bind(config.server.grpc_addr)
+            .await
+            .with_context(|| format!("binding gRPC on {}", config.server.grpc_addr))?;
+        Ok(Self { config, service, http, grpc })
+    }
+
+    /// The bound HTTP address.
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http.local_addr().expect("bound listener has an address")
+    }
+
+    /// The bound gRPC address.
+    pub fn grpc_addr(&self) -> SocketAddr {
+        self.grpc.local_addr().expect("bound listener has an address")
+    }
+
+    /// The service (for tests and tools that run in-process).
+    pub fn service(&self) -> &Service {
+        &self.service
+    }
+
+    /// Serves both protocols until `shutdown` resolves, then drains in-flight
+    /// requests for at most `server.shutdown_grace_s` and closes the database.
+    pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+        let (http_addr, grpc_addr) = (self.http_addr(), self.grpc_addr());
+        let server = &self.config.server;
+        let timeout = Duration::from_secs(server.request_timeout_s);
+        let grace = Duration::from_secs(server.shutdown_grace_s);
+        let (stop_tx, stop_rx) = watch::channel(false);
+
+        let router = crate::http::router(self.service.clone(), Arc::new(Metrics::new()), timeout);
+        let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
+
+        let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
+        crate::grpc::set_serving(&health).await;
+        let grpc = tonic::transport::Server::builder()
+            .timeout(timeout)
+            .add_routes(routes)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx.clone()));
+
+        let sweeper = tokio::spawn(sweep_periodically(self.service.clone(), self.config.clone(), stop_rx.clone()));
+        tracing::info!(%http_addr, %grpc_addr, "changedet listening http={http_addr} grpc={grpc_addr}");
+
+        let http = tokio::spawn(async move { http.await.context("HTTP server") });
+        let grpc = tokio::spawn(async move { grpc.await.context("gRPC server") });
+        shutdown.await;
+        tracing::info!("shutting down");
+        let _ = stop_tx.send(true);
+        let drained = tokio::time::timeout(grace, async {
+            let (h, g) = tokio::join!(http, grpc);
+            h??;
+            g??;
+            anyhow::Ok(())
+        })
+        .await;
+        sweeper.abort();
+        self.service.storage().db.close().await;
+        match drained {
+            Ok(result) => result,
+            Err(_) => {
+                tracing::warn!(grace_s = grace.as_secs(), "in-flight requests cut off at the end of the grace period");
+                Ok(())
+            }
+        }
+    }
+}
+
+async fn stopped(mut stop: watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+async fn sweep_periodically(service: Service, config: Config, mut stop: watch::Receiver<bool>) {
+    let mut tick = tokio::time::interval(Duration::from_secs(config.storage.sweep_interval_s));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                if let Err(e) = service.sweep(&config.storage).await {
+                    tracing::warn!(error = %e, "orphan sweep failed");
+                }
+            }
+            _ = stop.changed() => return,
+        }
+    }
+}

@@ -1,0 +1,68 @@
+//! Queries on sites.
+
+use chrono::{DateTime, Utc};
+use sqlx::any::AnyRow;
+use sqlx::Row;
+
+use super::database::{is_unique_violation, Database};
+use crate::domain::{Site, SiteId};
+use crate::error::{Error, Result};
+
+const SELECT_SITES: &str = "SELECT s.id, s.name, s.created_at_us, \
+     (SELECT COUNT(*) FROM reference_images r WHERE r.site_id = s.id) AS reference_count \
+     FROM sites s";
+
+pub(super) fn to_micros(t: DateTime<Utc>) -> i64 {
+    t.timestamp_micros()
+}
+
+pub(super) fn from_micros(us: i64) -> Result<DateTime<Utc>> {
+    DateTime::from_timestamp_micros(us).ok_or_else(|| Error::internal(anyhow::anyhow!("stored time {us} out of range")))
+}
+
+pub(super) fn column_u64(row: &AnyRow, column: &str) -> Result<u64> {
+    let value: i64 = row.try_get(column)?;
+    u64::try_from(value).map_err(|_| Error::internal(anyhow::anyhow!("negative {column} in the database")))
+}
+
+fn site_from_row(row: &AnyRow) -> Result<Site> {
+    let id: String = row.try_get("id")?;
+    Ok(Site {
+        id: SiteId::parse(&id).map_err(|e| Error::internal(anyhow::anyhow!("stored site id: {e}")))?,
+        name: row.try_get("name")?,
+        created_at: from_micros(row.try_get("created_at_us")?)?,
+        reference_count: column_u64(row, "reference_count")?,
+    })
+}
+
+impl Database {
+    /// Stores a new site; [`Error::AlreadyExists`] if the id is taken.
+    pub async fn insert_site(&self, site: &Site) -> Result<()> {
+        let inserted = sqlx::query("INSERT INTO sites (id, name, created_at_us) VALUES ($1, $2, $3)")
+            .bind(site.id.as_str())
+            .bind(&site.name)
+            .bind(to_micros(site.created_at))
+            .execute(&self.pool)
+            .await;
+        match inserted {
+            Ok(_) => Ok(()),
+            Err(e) if is_unique_violation(&e) => Err(Error::AlreadyExists(format!("site {}", site.id))),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// One site, if it exists.
+    pub async fn get_site(&self, id: &SiteId) -> Result<Option<Site>> {
+        let row = sqlx::query(&format!("{SELECT_SITES} WHERE s.id = $1"))
+            .bind(id.as_str())
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(site_from_row).transpose()
+    }
+
+    /// Every site, ordered by id.
+    pub async fn list_sites(&self) -> Result<Vec<Site>> {
+        let rows = sqlx::query(&format!("{SELECT_SITES} ORDER BY s.id")).fetch_all(&self.pool).await?;
+        rows.iter().map(site_from_row).collect()
+    }
+}

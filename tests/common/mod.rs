@@ -1,0 +1,240 @@
+//! The integration-test harness: starts the real server (both listeners on
+//! port 0) on SQLite in a temporary directory or on PostgreSQL in a fresh
+//! schema, and hands out HTTP and gRPC clients.
+#![allow(dead_code)]
+
+use std::io::Cursor;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use changedet::config::Config;
+use changedet::grpc::pb::reference_map_client::ReferenceMapClient;
+use changedet::startup::Application;
+use tempfile::TempDir;
+use tokio::sync::oneshot;
+use tonic::transport::Channel;
+
+/// PostgreSQL used by the tests (trust auth on this machine).
+pub fn postgres_url() -> String {
+    std::env::var("CHANGEDET_TEST_POSTGRES_URL").unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into())
+}
+
+/// The SQL engine a test runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// Generates one `#[tokio::test]` per backend for each listed async fn
+/// taking a [`Backend`].
+#[macro_export]
+macro_rules! on_both_backends {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $( #[tokio::test(flavor = "multi_thread", worker_threads = 2)] async fn $name() { super::$name($crate::common::Backend::Sqlite).await } )*
+        }
+        mod postgres {
+            $( #[tokio::test(flavor = "multi_thread", worker_threads = 2)] async fn $name() {
+                if $crate::common::postgres_available().await { super::$name($crate::common::Backend::Postgres).await }
+            } )*
+        }
+    };
+}
+
+/// Whether PostgreSQL answers. Under CI (`CI` set) its absence fails the
+/// test loudly; elsewhere the test is skipped with a warning.
+pub async fn postgres_available() -> bool {
+    let reachable =
+        tokio::time::timeout(std::time::Duration::from_secs(5), tokio::net::TcpStream::connect("127.0.0.1:5432"))
+            .await
+            .is_ok_and(|r| r.is_ok());
+    if !reachable {
+        if std::env::var_os("CI").is_some() {
+            panic!("PostgreSQL is not reachable on 127.0.0.1:5432, and CI needs it");
+        }
+        eprintln!("WARNING: PostgreSQL not reachable on 127.0.0.1:5432; skipping the PostgreSQL variant");
+    }
+    reachable
+}
+
+/// Where a test server keeps its data, kept across restarts.
+pub struct TestData {
+    pub dir: TempDir,
+    pub database_url: String,
+}
+
+impl TestData {
+    /// Fresh storage on `backend`: a temporary SQLite file, or a new schema.
+    pub async fn new(backend: Backend) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let database_url = match backend {
+            Backend::Sqlite => format!("sqlite://{}/changedet.db", dir.path().display()),
+            Backend::Postgres => {
+                let schema = format!("t_{}", uuid::Uuid::new_v4().simple());
+                let pool = sqlx::PgPool::connect(&postgres_url()).await.expect("PostgreSQL connection");
+                sqlx::query(&format!("CREATE SCHEMA {schema}")).execute(&pool).await.unwrap();
+                pool.close().await;
+                format!("{}?options=-c%20search_path%3D{schema}", postgres_url())
+            }
+        };
+        Self { dir, database_url }
+    }
+
+    pub fn blob_dir(&self) -> PathBuf {
+        self.dir.path().join("blobs")
+    }
+
+    /// The configuration of a server on this data, listening on port 0.
+    pub fn config(&self) -> Config {
+        let mut config = Config::defaults();
+        config.server.http_addr = "127.0.0.1:0".parse().unwrap();
+        config.server.grpc_addr = "127.0.0.1:0".parse().unwrap();
+        config.server.shutdown_grace_s = 5;
+        config.storage.database_url = self.database_url.clone();
+        config.storage.blob_dir = self.blob_dir();
+        config.storage.max_connections = 4;
+        config
+    }
+}
+
+/// A running server.
+pub struct TestServer {
+    pub http: String,
+    pub service: changedet::service::Service,
+    pub grpc_addr: SocketAddr,
+    pub client: reqwest::Client,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl TestServer {
+    /// Starts a server with `config`.
+    pub async fn start(config: Config) -> Self {
+        let app = Application::build(config).await.expect("server starts");
+        let http = format!("http://{}", app.http_addr());
+        let grpc_addr = app.grpc_addr();
+        let service = app.service().clone();
+        let (stop, stopped) = oneshot::channel();
+        let task = tokio::spawn(app.run(async {
+            let _ = stopped.await;
+        }));
+        Self { http, service, grpc_addr, client: reqwest::Client::new(), stop: Some(stop), task: Some(task) }
+    }
+
+    /// Stops the server and waits until it has closed its listeners and database.
+    pub async fn stop(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        self.task.take().unwrap().await.unwrap().unwrap();
+    }
+
+    /// Removes orphan blobs now, with no grace period.
+    pub async fn sweep_now(&self) -> usize {
+        self.service.storage().sweep_orphans(std::time::Duration::ZERO).await.unwrap()
+    }
+
+    pub async fn grpc(&self) -> ReferenceMapClient<Channel> {
+        ReferenceMapClient::connect(format!("http://{}", self.grpc_addr)).await.unwrap()
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.http)
+    }
+
+    /// Creates a site over HTTP.
+    pub async fn create_site(&self, id: &str) {
+        let r = self
+            .client
+            .post(self.url("/v1/sites"))
+            .json(&serde_json::json!({"id": id, "name": id}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+    }
+
+    /// Registers a reference over HTTP; returns the status and JSON body.
+    pub async fn register(&self, site: &str, metadata: serde_json::Value, image: Vec<u8>) -> (u16, serde_json::Value) {
+        let form = reqwest::multipart::Form::new()
+            .part(
+                "metadata",
+                reqwest::multipart::Part::text(metadata.to_string()).mime_str("application/json").unwrap(),
+            )
+            .part("image", reqwest::multipart::Part::bytes(image).file_name("frame"));
+        let r =
+            self.client.post(self.url(&format!("/v1/sites/{site}/references"))).multipart(form).send().await.unwrap();
+        (r.status().as_u16(), r.json().await.unwrap())
+    }
+
+    /// GET as JSON.
+    pub async fn get_json(&self, path: &str) -> (u16, serde_json::Value) {
+        let r = self.client.get(self.url(path)).send().await.unwrap();
+        (r.status().as_u16(), r.json().await.unwrap())
+    }
+
+    /// POST JSON.
+    pub async fn post_json(&self, path: &str, body: serde_json::Value) -> (u16, serde_json::Value) {
+        let r = self.client.post(self.url(path)).json(&body).send().await.unwrap();
+        (r.status().as_u16(), r.json().await.unwrap())
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
+}
+
+/// Registration metadata as JSON.
+pub fn metadata(run: &str, index: u64, x: f64, y: f64, yaw: f64) -> serde_json::Value {
+    serde_json::json!({"run_id": run, "index": index, "pose": {"x": x, "y": y, "yaw": yaw}, "captured_at": "2026-12-01T10:00:00Z"})
+}
+
+/// A small JPEG whose content depends on `seed` (distinct blobs).
+pub fn jpeg(width: u32, height: u32, seed: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([(x * 7 + seed * 13) as u8, (y * 5 + seed * 3) as u8, ((x + y + seed) * 11) as u8])
+    });
+    let mut out = Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+    out.into_inner()
+}
+
+/// A small PNG.
+pub fn png(width: u32, height: u32) -> Vec<u8> {
+    let mut out = Cursor::new(Vec::new());
+    image::RgbImage::new(width, height).write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// A valid PNG signature and header claiming `width`×`height` pixels, with
+/// almost no data: a decompression bomb's shape.
+pub fn png_claiming(width: u32, height: u32) -> Vec<u8> {
+    let mut bytes = png(1, 1);
+    bytes[16..20].copy_from_slice(&width.to_be_bytes());
+    bytes[20..24].copy_from_slice(&height.to_be_bytes());
+    let crc = crc32fast::hash(&bytes[12..29]);
+    bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+    bytes
+}
+
+/// Files below a directory (the blob store's content).
+pub fn files_below(dir: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else { continue };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                found.push(path);
+            }
+        }
+    }
+    found.sort();
+    found
+}

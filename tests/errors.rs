@@ -1,0 +1,251 @@
+//! Bad input on both protocols: the right HTTP status and gRPC code, a message
+//! that says what was wrong, and nothing already stored changed.
+
+mod common;
+
+use changedet::grpc::pb;
+use common::{files_below, jpeg, metadata, png_claiming, Backend, TestData, TestServer};
+use reqwest::multipart::{Form, Part};
+use serde_json::{json, Value};
+
+const LIMIT: usize = 200_000;
+const BATCH_LIMIT: usize = 300_000;
+
+fn grpc_item(run: &str, index: u64, pose: Option<pb::Pose>, image: Vec<u8>) -> pb::RegisterReferenceRequest {
+    pb::RegisterReferenceRequest {
+        site_id: "lab".into(),
+        run_id: run.into(),
+        index,
+        pose,
+        captured_at: "2026-12-01T10:00:00Z".into(),
+        image,
+    }
+}
+
+fn at(x: f64, y: f64, yaw: f64) -> Option<pb::Pose> {
+    Some(pb::Pose { x, y, yaw })
+}
+
+async fn http_form(server: &TestServer, site: &str, form: Form) -> (u16, Value) {
+    let r =
+        server.client.post(server.url(&format!("/v1/sites/{site}/references"))).multipart(form).send().await.unwrap();
+    (r.status().as_u16(), r.json().await.unwrap())
+}
+
+fn form(meta: &str, image: Vec<u8>) -> Form {
+    Form::new().text("metadata", meta.to_owned()).part("image", Part::bytes(image))
+}
+
+fn expect_http(got: (u16, Value), status: u16, code: &str, words: &str) {
+    assert_eq!(got.0, status, "{}", got.1);
+    assert_eq!(got.1["error"]["code"], code, "{}", got.1);
+    let message = got.1["error"]["message"].as_str().unwrap();
+    assert!(message.contains(words), "message {message:?} should mention {words:?}");
+}
+
+fn expect_grpc<T: std::fmt::Debug>(got: Result<tonic::Response<T>, tonic::Status>, code: tonic::Code, words: &str) {
+    let status = got.unwrap_err();
+    assert_eq!(status.code(), code, "{status:?}");
+    assert!(status.message().contains(words), "message {:?} should mention {words:?}", status.message());
+}
+
+async fn bad_input_is_refused_and_nothing_changes(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let mut config = data.config();
+    config.limits.max_image_bytes = LIMIT;
+    config.limits.max_batch_bytes = BATCH_LIMIT;
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+    let (status, _) = server.register("lab", metadata("a", 0, 0.0, 0.0, 0.0), jpeg(64, 48, 0)).await;
+    assert_eq!(status, 201);
+    let mut grpc = server.grpc().await;
+    grpc.register_reference(grpc_item("a", 1, at(0.2, 0.0, 0.0), jpeg(64, 48, 1))).await.unwrap();
+    let blobs_before = files_below(&data.blob_dir());
+    let (_, listing_before) = server.get_json("/v1/sites/lab/references").await;
+    let meta = metadata("a", 5, 1.0, 0.0, 0.0).to_string();
+
+    // Image bytes that do not decode.
+    expect_http(
+        http_form(&server, "lab", form(&meta, b"\x89PNG\r\n\x1a\nbroken".to_vec())).await,
+        422,
+        "bad_image",
+        "does not decode",
+    );
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), b"garbage".to_vec())).await,
+        tonic::Code::InvalidArgument,
+        "neither PNG nor JPEG",
+    );
+
+    // An image over the byte limit (the service's own check) ...
+    let big = vec![0u8; LIMIT + 1];
+    expect_http(
+        http_form(&server, "lab", form(&meta, big.clone())).await,
+        413,
+        "payload_too_large",
+        &LIMIT.to_string(),
+    );
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), big)).await,
+        tonic::Code::ResourceExhausted,
+        &LIMIT.to_string(),
+    );
+    // ... and a body over the transport limit: a batch whose second image
+    // ends just past `limits.max_batch_bytes` (so the refusal comes at the
+    // end of the upload and the client reads the answer, as curl would).
+    let batch = Form::new()
+        .text("metadata", meta.clone())
+        .part("image", Part::bytes(vec![1u8; BATCH_LIMIT / 2]))
+        .text("metadata", meta.clone())
+        .part("image", Part::bytes(vec![2u8; BATCH_LIMIT / 2]));
+    let r = server.client.post(server.url("/v1/sites/lab/references/batch")).multipart(batch).send().await.unwrap();
+    expect_http(
+        (r.status().as_u16(), r.json().await.unwrap()),
+        413,
+        "payload_too_large",
+        &format!("request body exceeds the limit of {BATCH_LIMIT} bytes"),
+    );
+    let huge = vec![0u8; LIMIT * 4];
+    let status = grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), huge)).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::OutOfRange, "{status:?}");
+    assert!(status.message().contains("too large"), "{status:?}");
+
+    // A PNG whose header claims 100000×100000 pixels.
+    let bomb = png_claiming(100_000, 100_000);
+    expect_http(http_form(&server, "lab", form(&meta, bomb.clone())).await, 413, "image_too_large", "100000x100000");
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), bomb)).await,
+        tonic::Code::InvalidArgument,
+        "100000x100000",
+    );
+
+    // Non-finite or out-of-range pose values (JSON has no NaN: an overflowing number stands in).
+    let out_of_range = metadata("a", 5, 1.0, 0.0, 9.0).to_string();
+    expect_http(
+        http_form(&server, "lab", form(&out_of_range, jpeg(8, 8, 5))).await,
+        400,
+        "invalid_argument",
+        "pose.yaw",
+    );
+    let overflow = meta.replace("\"x\":1.0", "\"x\":1e999");
+    expect_http(http_form(&server, "lab", form(&overflow, jpeg(8, 8, 5))).await, 400, "malformed_request", "metadata");
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(f64::NAN, 0.0, 0.0), jpeg(8, 8, 5))).await,
+        tonic::Code::InvalidArgument,
+        "pose.x",
+    );
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(0.0, 2e6, 0.0), jpeg(8, 8, 5))).await,
+        tonic::Code::InvalidArgument,
+        "pose.y",
+    );
+    let (status, body) =
+        server.post_json("/v1/sites/lab/pair", json!({"pose": {"x": 0.0, "y": 0.0, "yaw": -7.0}})).await;
+    expect_http((status, body), 400, "invalid_argument", "pose.yaw");
+    expect_grpc(
+        grpc.pair(pb::PairRequest { site_id: "lab".into(), pose: at(0.0, f64::INFINITY, 0.0), options: None }).await,
+        tonic::Code::InvalidArgument,
+        "pose.y",
+    );
+    let bad_option = pb::PairingOptions { max_yaw_deg: Some(-1.0), ..Default::default() };
+    expect_grpc(
+        grpc.pair(pb::PairRequest { site_id: "lab".into(), pose: at(0.0, 0.0, 0.0), options: Some(bad_option) }).await,
+        tonic::Code::InvalidArgument,
+        "options.max_yaw_deg",
+    );
+
+    // Unknown site.
+    expect_http(http_form(&server, "nope", form(&meta, jpeg(8, 8, 5))).await, 404, "not_found", "site nope");
+    expect_grpc(
+        grpc.register_reference(pb::RegisterReferenceRequest {
+            site_id: "nope".into(),
+            ..grpc_item("a", 5, at(1.0, 0.0, 0.0), jpeg(8, 8, 5))
+        })
+        .await,
+        tonic::Code::NotFound,
+        "site nope",
+    );
+    expect_http(
+        server.post_json("/v1/sites/nope/pair", json!({"pose": {"x": 0.0, "y": 0.0, "yaw": 0.0}})).await,
+        404,
+        "not_found",
+        "site nope",
+    );
+
+    // Duplicate (run, index), with a different image (so a new blob is written and must be swept, not kept).
+    expect_http(
+        server.register("lab", metadata("a", 1, 9.0, 9.0, 0.0), jpeg(64, 48, 7)).await,
+        409,
+        "already_exists",
+        "index 1 in run a",
+    );
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 0, at(9.0, 9.0, 0.0), jpeg(64, 48, 8))).await,
+        tonic::Code::AlreadyExists,
+        "index 0 in run a",
+    );
+    expect_http(server.post_json("/v1/sites", json!({"id": "lab"})).await, 409, "already_exists", "site lab");
+
+    // A missing part (gRPC: a missing field).
+    let no_image = Form::new().text("metadata", meta.clone());
+    expect_http(http_form(&server, "lab", no_image).await, 400, "malformed_request", "missing part `image`");
+    let no_metadata = Form::new().part("image", Part::bytes(jpeg(8, 8, 5)));
+    expect_http(http_form(&server, "lab", no_metadata).await, 400, "malformed_request", "missing part `metadata`");
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, None, jpeg(8, 8, 5))).await,
+        tonic::Code::InvalidArgument,
+        "pose: is required",
+    );
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), Vec::new())).await,
+        tonic::Code::InvalidArgument,
+        "empty",
+    );
+
+    // Malformed JSON (gRPC: a malformed text field).
+    expect_http(
+        http_form(&server, "lab", form("{\"run_id\": \"a\",", jpeg(8, 8, 5))).await,
+        400,
+        "malformed_request",
+        "metadata",
+    );
+    let r = server
+        .client
+        .post(server.url("/v1/sites/lab/pair"))
+        .header("content-type", "application/json")
+        .body("{\"pose\": ")
+        .send()
+        .await
+        .unwrap();
+    expect_http((r.status().as_u16(), r.json().await.unwrap()), 400, "malformed_request", "JSON syntax");
+    let mut bad_time = grpc_item("a", 5, at(1.0, 0.0, 0.0), jpeg(8, 8, 5));
+    bad_time.captured_at = "yesterday".into();
+    expect_grpc(grpc.register_reference(bad_time).await, tonic::Code::InvalidArgument, "captured_at");
+
+    // A wrong content type (gRPC: an image of another format).
+    let r = server
+        .client
+        .post(server.url("/v1/sites/lab/references"))
+        .header("content-type", "text/plain")
+        .body("hello")
+        .send()
+        .await
+        .unwrap();
+    expect_http((r.status().as_u16(), r.json().await.unwrap()), 415, "unsupported_media_type", "multipart/form-data");
+    let r = server.client.post(server.url("/v1/sites/lab/pair")).body("{}").send().await.unwrap();
+    expect_http((r.status().as_u16(), r.json().await.unwrap()), 415, "unsupported_media_type", "application/json");
+    expect_grpc(
+        grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec()))
+            .await,
+        tonic::Code::InvalidArgument,
+        "gif",
+    );
+
+    // Nothing already stored changed: same rows, and after a sweep the same blobs.
+    let (_, listing_after) = server.get_json("/v1/sites/lab/references").await;
+    assert_eq!(listing_before, listing_after);
+    server.sweep_now().await;
+    assert_eq!(files_below(&data.blob_dir()), blobs_before);
+}
+
+on_both_backends!(bad_input_is_refused_and_nothing_changes);

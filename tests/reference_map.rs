@@ -1,0 +1,291 @@
+//! The reference map end to end, over HTTP and gRPC, on SQLite and PostgreSQL.
+
+mod common;
+
+use changedet::grpc::pb;
+use common::{jpeg, metadata, Backend, TestData, TestServer};
+use serde_json::json;
+
+/// A site with a straight run "a" of 30 frames along +x every 0.2 m, and a
+/// run "b" of 5 frames along the same line facing the other way.
+async fn seeded(backend: Backend) -> (TestData, TestServer) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    for i in 0..30u32 {
+        let (status, body) =
+            server.register("lab", metadata("a", i.into(), f64::from(i) * 0.2, 0.0, 0.0), jpeg(64, 48, i)).await;
+        assert_eq!(status, 201, "{body}");
+    }
+    for i in 0..5u32 {
+        let (status, body) = server
+            .register(
+                "lab",
+                metadata("b", i.into(), f64::from(i) * 0.2, 0.02, std::f64::consts::PI),
+                jpeg(64, 48, 100 + i),
+            )
+            .await;
+        assert_eq!(status, 201, "{body}");
+    }
+    (data, server)
+}
+
+async fn sites_are_created_listed_and_fetched(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("alpha").await;
+    let mut grpc = server.grpc().await;
+    let created = grpc
+        .create_site(pb::CreateSiteRequest { id: "beta".into(), name: "Beta floor".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(created.name, "Beta floor");
+    let (status, listed) = server.get_json("/v1/sites").await;
+    assert_eq!(status, 200);
+    let ids: Vec<&str> = listed["sites"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["alpha", "beta"]);
+    let via_grpc = grpc.list_sites(pb::ListSitesRequest {}).await.unwrap().into_inner();
+    assert_eq!(via_grpc.sites.len(), 2);
+    let (status, beta) = server.get_json("/v1/sites/beta").await;
+    assert_eq!((status, beta["name"].as_str()), (200, Some("Beta floor")));
+    let alpha = grpc.get_site(pb::GetSiteRequest { site_id: "alpha".into() }).await.unwrap().into_inner();
+    assert_eq!(alpha.reference_count, 0);
+}
+
+async fn references_are_listed_queried_fetched_and_deleted(backend: Backend) {
+    let (_data, server) = seeded(backend).await;
+    let mut grpc = server.grpc().await;
+
+    let (status, page) = server.get_json("/v1/sites/lab/references?run_id=a&limit=20").await;
+    assert_eq!(status, 200);
+    assert_eq!(page["references"].as_array().unwrap().len(), 20);
+    let token = page["next_page_token"].as_str().unwrap().to_owned();
+    let rest = grpc
+        .list_references(pb::ListReferencesRequest {
+            site_id: "lab".into(),
+            run_id: "a".into(),
+            limit: 20,
+            page_token: token,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(rest.references.len(), 10);
+    assert!(rest.next_page_token.is_empty());
+    assert_eq!(rest.references[0].index, 20);
+
+    let (_, near) = server.get_json("/v1/sites/lab/references/near?x=1.0&y=0&radius_m=0.25").await;
+    let near_ids: Vec<u64> =
+        near["references"].as_array().unwrap().iter().map(|n| n["reference"]["index"].as_u64().unwrap()).collect();
+    assert_eq!(&near_ids[..1], &[5], "{near}");
+    let grpc_near = grpc
+        .query_references(pb::QueryReferencesRequest {
+            site_id: "lab".into(),
+            x: 1.0,
+            y: 0.0,
+            radius_m: 0.25,
+            limit: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(grpc_near.references.len(), near_ids.len());
+    assert!(grpc_near.references.windows(2).all(|w| w[0].distance_m <= w[1].distance_m));
+
+    let first = &page["references"][0];
+    let id = first["id"].as_str().unwrap();
+    let image = server.client.get(server.url(&format!("/v1/sites/lab/references/{id}/image"))).send().await.unwrap();
+    assert_eq!(image.headers()["content-type"], "image/jpeg");
+    assert_eq!(image.bytes().await.unwrap().to_vec(), jpeg(64, 48, 0));
+    let via_grpc = grpc
+        .get_reference_image(pb::GetReferenceImageRequest { site_id: "lab".into(), reference_id: id.into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(via_grpc.image, jpeg(64, 48, 0));
+    assert_eq!(via_grpc.reference.unwrap().width, 64);
+
+    let (_, runs) = server.get_json("/v1/sites/lab/runs").await;
+    assert_eq!(runs["runs"][0]["reference_count"], 30);
+    assert_eq!(runs["runs"][1]["last_index"], 4);
+
+    let deleted = server.client.delete(server.url("/v1/sites/lab/runs/b")).send().await.unwrap();
+    assert_eq!(deleted.json::<serde_json::Value>().await.unwrap()["deleted"], 5);
+    let again = grpc.delete_run(pb::DeleteRunRequest { site_id: "lab".into(), run_id: "b".into() }).await.unwrap_err();
+    assert_eq!(again.code(), tonic::Code::NotFound);
+    let site = grpc.get_site(pb::GetSiteRequest { site_id: "lab".into() }).await.unwrap().into_inner();
+    assert_eq!(site.reference_count, 30);
+}
+
+async fn pairing_returns_the_sequence_on_both_protocols(backend: Backend) {
+    let (_data, server) = seeded(backend).await;
+    let (status, http) =
+        server.post_json("/v1/sites/lab/pair", json!({"pose": {"x": 2.01, "y": 0.1, "yaw": 0.005}})).await;
+    assert_eq!(status, 200, "{http}");
+    assert_eq!(http["rule"], "yaw");
+    assert_eq!(http["matched"]["reference"]["index"], 10);
+    let indices: Vec<u64> =
+        http["sequence"].as_array().unwrap().iter().map(|r| r["reference"]["index"].as_u64().unwrap()).collect();
+    assert_eq!(indices, (0..=20).collect::<Vec<_>>());
+
+    let mut grpc = server.grpc().await;
+    let reply = grpc
+        .pair(pb::PairRequest {
+            site_id: "lab".into(),
+            pose: Some(pb::Pose { x: 2.01, y: 0.1, yaw: 0.005 }),
+            options: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let matched = reply.matched.unwrap();
+    assert_eq!(matched.reference.unwrap().id, http["matched"]["reference"]["id"].as_str().unwrap());
+    assert!((matched.distance_m - http["matched"]["distance_m"].as_f64().unwrap()).abs() < 1e-12);
+    assert_eq!(reply.sequence.len(), 21);
+
+    // Facing the other way, the robot gets run "b"; T = 1 is clipped at its start.
+    let options = pb::PairingOptions { sequence_half_length: Some(1), ..Default::default() };
+    let reply = grpc
+        .pair(pb::PairRequest {
+            site_id: "lab".into(),
+            pose: Some(pb::Pose { x: 0.0, y: 0.0, yaw: -179.9f64.to_radians() }),
+            options: Some(options),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let runs: Vec<(String, u64)> =
+        reply.sequence.iter().map(|p| p.reference.as_ref().map(|r| (r.run_id.clone(), r.index)).unwrap()).collect();
+    assert_eq!(runs, [("b".to_string(), 0), ("b".to_string(), 1)]);
+
+    // Too far: refused with the distance found.
+    let (status, err) =
+        server.post_json("/v1/sites/lab/pair", json!({"pose": {"x": 20.0, "y": 0.0, "yaw": 0.0}})).await;
+    assert_eq!(status, 422);
+    assert!(err["error"]["message"].as_str().unwrap().contains("14.200 m"), "{err}");
+    let status = grpc
+        .pair(pb::PairRequest {
+            site_id: "lab".into(),
+            pose: Some(pb::Pose { x: 20.0, y: 0.0, yaw: 0.0 }),
+            options: None,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    assert!(status.message().contains("14.200 m"));
+    // ... unless the request widens the limit.
+    let (status, _) = server
+        .post_json(
+            "/v1/sites/lab/pair",
+            json!({"pose": {"x": 20.0, "y": 0.0, "yaw": 0.0}, "options": {"max_distance_m": 15.0}}),
+        )
+        .await;
+    assert_eq!(status, 200);
+}
+
+async fn batches_report_each_item(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    let mut form = reqwest::multipart::Form::new();
+    for (i, image) in [jpeg(32, 32, 1), b"not an image".to_vec(), jpeg(32, 32, 2)].into_iter().enumerate() {
+        form = form
+            .text("metadata", metadata("r", i as u64, i as f64, 0.0, 0.0).to_string())
+            .part("image", reqwest::multipart::Part::bytes(image));
+    }
+    form = form
+        .text("metadata", metadata("r", 0, 9.0, 0.0, 0.0).to_string())
+        .part("image", reqwest::multipart::Part::bytes(jpeg(32, 32, 3)));
+    let r = server.client.post(server.url("/v1/sites/lab/references/batch")).multipart(form).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!((body["registered"].as_u64(), body["failed"].as_u64()), (Some(2), Some(2)), "{body}");
+    assert_eq!(body["results"][1]["error"]["code"], "bad_image");
+    assert_eq!(body["results"][3]["error"]["code"], "already_exists");
+
+    let items = (0..3u32).map(|i| pb::RegisterReferenceRequest {
+        site_id: "lab".into(),
+        run_id: "g".into(),
+        index: u64::from(i % 2),
+        pose: Some(pb::Pose { x: f64::from(i), y: 1.0, yaw: 0.0 }),
+        captured_at: "2026-12-01T10:00:00Z".into(),
+        image: jpeg(32, 32, 10 + i),
+    });
+    let mut grpc = server.grpc().await;
+    let reply = grpc.register_references(tokio_stream::iter(items.collect::<Vec<_>>())).await.unwrap().into_inner();
+    assert_eq!((reply.registered, reply.failed), (2, 1));
+    match &reply.results[2].outcome {
+        Some(pb::item_result::Outcome::Error(e)) => assert_eq!(e.code, "already_exists"),
+        other => panic!("expected an error, got {other:?}"),
+    }
+    let (_, site) = server.get_json("/v1/sites/lab").await;
+    assert_eq!(site["reference_count"], 4);
+}
+
+async fn batch_items_beyond_the_limit_are_refused_not_stored(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let mut config = data.config();
+    config.limits.max_batch_items = 2;
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+    let items: Vec<_> = (0..3u32)
+        .map(|i| pb::RegisterReferenceRequest {
+            site_id: "lab".into(),
+            run_id: "g".into(),
+            index: i.into(),
+            pose: Some(pb::Pose { x: f64::from(i), y: 0.0, yaw: 0.0 }),
+            captured_at: "2026-12-01T10:00:00Z".into(),
+            image: jpeg(16, 16, i),
+        })
+        .collect();
+    let reply = server.grpc().await.register_references(tokio_stream::iter(items)).await.unwrap().into_inner();
+    assert_eq!((reply.registered, reply.failed), (2, 1));
+    match &reply.results[2].outcome {
+        Some(pb::item_result::Outcome::Error(e)) => assert_eq!(e.code, "too_many_items"),
+        other => panic!("expected too_many_items, got {other:?}"),
+    }
+}
+
+async fn operations_endpoints_answer(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    let health = server.client.get(server.url("/healthz")).send().await.unwrap();
+    assert_eq!(health.status(), 200);
+    let (status, ready) = server.get_json("/readyz").await;
+    assert_eq!(status, 200, "{ready}");
+    assert_eq!(ready["database"], "ok");
+    assert!(ready["onnxruntime"]["build_info"].as_str().unwrap().contains("ORT Build Info"), "{ready}");
+    let (_, spec) = server.get_json("/openapi.json").await;
+    assert!(spec["paths"]["/v1/sites/{site_id}/pair"]["post"].is_object());
+    server.get_json("/v1/sites/nope").await;
+    let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(
+        metrics.lines().any(|l| l.starts_with("changedet_http_requests_total")
+            && l.contains(r#"route="/v1/sites/{site_id}""#)
+            && l.contains(r#"status="404""#)),
+        "{metrics}"
+    );
+    assert!(metrics.contains("changedet_http_request_duration_seconds_bucket"));
+
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    for service in ["", "changedet.v1.ReferenceMap"] {
+        let reply =
+            health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
+        assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    }
+}
+
+on_both_backends!(
+    sites_are_created_listed_and_fetched,
+    references_are_listed_queried_fetched_and_deleted,
+    pairing_returns_the_sequence_on_both_protocols,
+    batches_report_each_item,
+    batch_items_beyond_the_limit_are_refused_not_stored,
+    operations_endpoints_answer,
+);

@@ -1,0 +1,74 @@
+//! Durability: what was registered answers the same after a restart, and the
+//! sweeper removes only blobs that no row references.
+
+mod common;
+
+use common::{files_below, jpeg, metadata, Backend, TestData, TestServer};
+use serde_json::json;
+
+async fn pairing_answers_the_same_after_a_restart(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("hall").await;
+    for i in 0..15u32 {
+        let yaw = if i % 2 == 0 { 0.0 } else { 0.3 };
+        let (status, _) =
+            server.register("hall", metadata("r1", i.into(), f64::from(i) * 0.3, 0.0, yaw), jpeg(32, 24, i)).await;
+        assert_eq!(status, 201);
+    }
+    let queries = [
+        json!({"pose": {"x": 1.0, "y": 0.05, "yaw": 0.0}}),
+        json!({"pose": {"x": 2.9, "y": -0.1, "yaw": 0.31}, "options": {"sequence_half_length": 3}}),
+        json!({"pose": {"x": 4.2, "y": 0.0, "yaw": 0.15}}),
+    ];
+    let mut before = Vec::new();
+    for q in &queries {
+        before.push(server.post_json("/v1/sites/hall/pair", q.clone()).await);
+    }
+    server.stop().await;
+
+    let server = TestServer::start(data.config()).await;
+    for (q, expected) in queries.iter().zip(&before) {
+        assert_eq!(&server.post_json("/v1/sites/hall/pair", q.clone()).await, expected);
+    }
+    assert_eq!(before[0].0, 200);
+    // The restarted index also takes new registrations and deletions.
+    let (status, _) = server.register("hall", metadata("r2", 0, 1.0, 0.05, 0.0), jpeg(32, 24, 99)).await;
+    assert_eq!(status, 201);
+    let (_, paired) = server.post_json("/v1/sites/hall/pair", queries[0].clone()).await;
+    assert_eq!(paired["matched"]["reference"]["run_id"], "r2");
+    server.client.delete(server.url("/v1/sites/hall/runs/r2")).send().await.unwrap();
+    assert_eq!(server.post_json("/v1/sites/hall/pair", queries[0].clone()).await, before[0]);
+}
+
+async fn sweeper_removes_only_orphans(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("hall").await;
+    for i in 0..3u32 {
+        server.register("hall", metadata("keep", i.into(), f64::from(i), 0.0, 0.0), jpeg(16, 16, i)).await;
+        server.register("hall", metadata("drop", i.into(), f64::from(i), 1.0, 0.0), jpeg(16, 16, 10 + i)).await;
+    }
+    // The same image in both runs: shared blob, must survive the deletion.
+    server.register("hall", metadata("drop", 9, 5.0, 1.0, 0.0), jpeg(16, 16, 0)).await;
+    // A blob left by an interrupted registration (written, never committed).
+    let orphan = data.blob_dir().join("images/00/00deadbeef");
+    std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
+    std::fs::write(&orphan, b"left over").unwrap();
+    assert_eq!(files_below(&data.blob_dir()).len(), 7);
+
+    // Young blobs are protected by the grace period.
+    assert_eq!(server.service.storage().sweep_orphans(std::time::Duration::from_secs(3600)).await.unwrap(), 0);
+    server.client.delete(server.url("/v1/sites/hall/runs/drop")).send().await.unwrap();
+    assert_eq!(server.sweep_now().await, 4);
+    assert_eq!(files_below(&data.blob_dir()).len(), 3);
+    let (_, page) = server.get_json("/v1/sites/hall/references").await;
+    for reference in page["references"].as_array().unwrap() {
+        let id = reference["id"].as_str().unwrap();
+        let image =
+            server.client.get(server.url(&format!("/v1/sites/hall/references/{id}/image"))).send().await.unwrap();
+        assert_eq!(image.status(), 200);
+    }
+}
+
+on_both_backends!(pairing_answers_the_same_after_a_restart, sweeper_removes_only_orphans);
