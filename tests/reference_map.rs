@@ -281,7 +281,27 @@ async fn operations_endpoints_answer(backend: Backend) {
     }
 }
 
+async fn reflection_v1_lists_the_services(backend: Backend) {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr)).unwrap().connect().await.unwrap();
+    let mut client = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut replies = client.server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else { panic!("{reply:?}") };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"changedet.v1.ReferenceMap".to_string()), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+}
+
 on_both_backends!(
+    reflection_v1_lists_the_services,
     sites_are_created_listed_and_fetched,
     references_are_listed_queried_fetched_and_deleted,
     pairing_returns_the_sequence_on_both_protocols,

@@ -88,5 +88,13 @@ check "curl far pose is 422" test "$(tail -1 <<<"$far")" = 422
 farg=$("$grpcurl" -plaintext -d '{"site_id":"smoke","pose":{"x":50,"y":0,"yaw":0}}' "$grpc" changedet.v1.ReferenceMap/Pair 2>&1 || true)
 check "grpcurl far pose is FailedPrecondition" grep -q 'FailedPrecondition' <<<"$farg"
 
+# Without ONNX Runtime the server refuses to start and says how to get it.
+missing=$(env -u ORT_DYLIB_PATH CHANGEDET__INFERENCE__ORT_DYLIB_PATH="$work/nowhere.so" CHANGEDET__SERVER__HTTP_ADDR=127.0.0.1:0 \
+  CHANGEDET__SERVER__GRPC_ADDR=127.0.0.1:0 CHANGEDET__STORAGE__DATABASE_URL="sqlite://$work/db2.sqlite" \
+  CHANGEDET__STORAGE__BLOB_DIR="$work/blobs2" "$bin" serve 2>&1 && echo "started anyway" || true)
+check "a missing ONNX Runtime fails the start with instructions" grep -q 'make deps' <<<"$missing"
+bad=$(CHANGEDET__PAIRING__MAX_YAW_DEG=lots "$bin" serve 2>&1 || true)
+check "a bad config value names its key" grep -q 'pairing.max_yaw_deg' <<<"$bad"
+
 echo "api_smoke: $passed passed, $failed failed"
 [[ $failed -eq 0 ]]
