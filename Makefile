@@ -13,7 +13,8 @@ GRPCURL     := $(DEPS)/bin/grpcurl
 PYTHON      ?= python3
 CARGO       ?= cargo
 
-export ORT_DYLIB_PATH ?= $(ORT_LIB)
+ORT_DYLIB_PATH := $(or $(ORT_DYLIB_PATH),$(ORT_LIB))
+export ORT_DYLIB_PATH
 export PATH := $(DEPS)/bin:$(PATH)
 
 .PHONY: help deps run test lint fmt bench clean-deps
