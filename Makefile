@@ -56,7 +56,7 @@ fmt: ## Format the code
 	$(CARGO) fmt --all
 
 test: deps lint ## Every test: lint, unit, integration (SQLite and PostgreSQL), curl/grpcurl script
-	$(CARGO) test --all-targets
+	$(CARGO) test --lib --bins --tests
 	bash tests/scripts/api_smoke.sh
 
 bench: $(ORT_LIB) ## Benchmarks: pairing index (criterion) and registration load against a running server

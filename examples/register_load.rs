@@ -5,8 +5,8 @@
 //! `cargo run --release --example register_load -- --url http://127.0.0.1:8080 --count 2000 --concurrency 8`
 
 use std::io::Cursor;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use clap::Parser;
@@ -56,11 +56,8 @@ async fn main() -> anyhow::Result<()> {
     let images: Arc<Vec<Vec<u8>>> = Arc::new((0..args.images).map(|i| frame(args.width, args.height, i)).collect());
     let mean_size = images.iter().map(Vec::len).sum::<usize>() / images.len();
     let client = reqwest::Client::new();
-    let created = client
-        .post(format!("{}/v1/sites", args.url))
-        .json(&serde_json::json!({"id": args.site}))
-        .send()
-        .await?;
+    let created =
+        client.post(format!("{}/v1/sites", args.url)).json(&serde_json::json!({"id": args.site})).send().await?;
     anyhow::ensure!(created.status() == 201 || created.status() == 409, "creating the site: {}", created.status());
     let run = format!("load-{}", std::process::id());
     let next = Arc::new(AtomicU64::new(0));

@@ -211,7 +211,9 @@ impl Config {
                 if !addr.ip().is_loopback() {
                     return Err(key_error(
                         key,
-                        format!("{addr} is not a loopback address and there is no authentication yet; set server.allow_remote_without_auth = true to accept that"),
+                        format!(
+                            "{addr} is not a loopback address and there is no authentication yet; set server.allow_remote_without_auth = true to accept that"
+                        ),
                     ));
                 }
             }

@@ -4,9 +4,9 @@
 mod common;
 
 use changedet::grpc::pb;
-use common::{files_below, jpeg, metadata, png_claiming, Backend, TestData, TestServer};
+use common::{Backend, TestData, TestServer, files_below, jpeg, metadata, png_claiming};
 use reqwest::multipart::{Form, Part};
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 
 const LIMIT: usize = 200_000;
 const BATCH_LIMIT: usize = 300_000;

@@ -6,7 +6,7 @@ mod common;
 use std::time::Duration;
 
 use changedet::grpc::pb;
-use common::{jpeg, metadata, Backend, TestData, TestServer};
+use common::{Backend, TestData, TestServer, jpeg, metadata};
 
 async fn stalled_requests_hit_the_time_limit(backend: Backend) {
     let data = TestData::new(backend).await;

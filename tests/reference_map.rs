@@ -3,7 +3,7 @@
 mod common;
 
 use changedet::grpc::pb;
-use common::{jpeg, metadata, Backend, TestData, TestServer};
+use common::{Backend, TestData, TestServer, jpeg, metadata};
 use serde_json::json;
 
 /// A site with a straight run "a" of 30 frames along +x every 0.2 m, and a
@@ -282,16 +282,23 @@ async fn operations_endpoints_answer(backend: Backend) {
 }
 
 async fn reflection_v1_lists_the_services(backend: Backend) {
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
 
     let data = TestData::new(backend).await;
     let server = TestServer::start(data.config()).await;
-    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr)).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut client = ServerReflectionClient::new(channel);
-    let request = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
     let mut replies = client.server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
     let reply = replies.message().await.unwrap().unwrap();
     let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else { panic!("{reply:?}") };

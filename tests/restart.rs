@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{files_below, jpeg, metadata, Backend, TestData, TestServer};
+use common::{Backend, TestData, TestServer, files_below, jpeg, metadata};
 use serde_json::json;
 
 async fn pairing_answers_the_same_after_a_restart(backend: Backend) {

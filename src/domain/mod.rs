@@ -9,7 +9,7 @@ mod pose;
 mod reference;
 
 pub use ids::{RunId, SiteId};
-pub use pose::{angle_difference, normalize_yaw, Pose, MAX_COORDINATE_M};
+pub use pose::{MAX_COORDINATE_M, Pose, angle_difference, normalize_yaw};
 pub use reference::{ImageFormat, NewReference, Reference, ReferenceId, Run, Site};
 
 /// A rule that input broke, with the offending field named.

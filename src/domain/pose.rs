@@ -53,11 +53,7 @@ impl Pose {
 /// Maps any finite angle to (−π, π].
 pub fn normalize_yaw(yaw: f64) -> f64 {
     let wrapped = yaw.rem_euclid(TAU);
-    if wrapped > PI {
-        wrapped - TAU
-    } else {
-        wrapped
-    }
+    if wrapped > PI { wrapped - TAU } else { wrapped }
 }
 
 /// Absolute difference of two angles across the wrap-around, in [0, π].

@@ -4,11 +4,11 @@
 //! whatever produced it: a use case, a malformed JSON body, a multipart body
 //! that is cut off by the size limit.
 
+use axum::Json;
 use axum::extract::multipart::MultipartError;
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{FromRequest, Multipart, Request};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use serde::de::DeserializeOwned;
 
 use crate::error::Error;

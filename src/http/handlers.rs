@@ -1,17 +1,17 @@
 //! The HTTP handlers: each reads the request, calls one use case and shapes
 //! the answer. No rule of the API lives here.
 
-use axum::extract::{Path, Query, State};
-use axum::http::{header, StatusCode};
-use axum::response::{IntoResponse, Response};
 use axum::Json;
+use axum::extract::{Path, Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use utoipa::IntoParams;
 
+use super::AppState;
 use super::dto::*;
 use super::error::{ApiJson, ApiMultipart, ErrorBody};
 use super::multipart::{read_items, read_single};
-use super::AppState;
 use crate::error::Result;
 use crate::service::{Batch, Caller};
 

@@ -23,7 +23,7 @@ pub use error::{ErrorBody, ErrorDetail};
 use crate::config::LimitsConfig;
 use crate::error::Error;
 use crate::service::Service;
-use crate::telemetry::{track_http, Metrics};
+use crate::telemetry::{Metrics, track_http};
 
 /// Largest body of the JSON endpoints, bytes.
 pub const JSON_BODY_LIMIT: usize = 64 * 1024;

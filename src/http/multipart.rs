@@ -1,8 +1,8 @@
 //! Reading registration forms: a JSON `metadata` part and an `image` part,
 //! once for a single registration, repeated (in that order) for a batch.
 
-use axum::extract::multipart::Field;
 use axum::extract::Multipart;
+use axum::extract::multipart::Field;
 use bytes::{Bytes, BytesMut};
 
 use super::dto::RegisterMetadataDto;
@@ -84,7 +84,7 @@ where
             other => {
                 return Err(Error::MalformedRequest(format!(
                     "unexpected part `{other}`; expected `metadata` and `image`"
-                )))
+                )));
             }
         }
     }

@@ -1,9 +1,9 @@
 //! Operations endpoints: liveness, readiness, metrics, the OpenAPI document.
 
-use axum::extract::State;
-use axum::http::{header, StatusCode};
-use axum::response::IntoResponse;
 use axum::Json;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
 use utoipa::OpenApi;
 
 use super::AppState;

@@ -9,7 +9,7 @@
 //! nearest faces away, because a robot passing the same spot in the opposite
 //! direction must not hide a usable reference a few centimetres further off.
 
-use crate::domain::{angle_difference, Invalid, Pose, ReferenceId};
+use crate::domain::{Invalid, Pose, ReferenceId, angle_difference};
 
 use super::SiteMap;
 

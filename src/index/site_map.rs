@@ -3,8 +3,8 @@
 
 use std::collections::HashMap;
 
-use rstar::primitives::GeomWithData;
 use rstar::RTree;
+use rstar::primitives::GeomWithData;
 
 use crate::domain::{Pose, ReferenceId, RunId};
 

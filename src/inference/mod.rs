@@ -7,4 +7,4 @@
 
 mod runtime;
 
-pub use runtime::{init_runtime, RuntimeInfo};
+pub use runtime::{RuntimeInfo, init_runtime};

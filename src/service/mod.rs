@@ -17,7 +17,7 @@ use std::sync::Arc;
 use tokio::sync::Semaphore;
 
 pub use batch::{Batch, ItemOutcome};
-pub use image_check::{check_image, CheckedImage};
+pub use image_check::{CheckedImage, check_image};
 pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};
 pub use references::{NearbyReference, RegisterInput};
 

@@ -3,7 +3,7 @@
 
 use super::references::parse_pose;
 use super::{Caller, Service};
-use crate::domain::{angle_difference, Pose, Reference, SiteId};
+use crate::domain::{Pose, Reference, SiteId, angle_difference};
 use crate::error::{Error, Result};
 use crate::index::{PairingParams, PairingRule};
 

@@ -4,7 +4,7 @@ use bytes::Bytes;
 use chrono::{DateTime, Utc};
 use uuid::Uuid;
 
-use super::{check_image, Caller, Service};
+use super::{Caller, Service, check_image};
 use crate::domain::{Invalid, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
 

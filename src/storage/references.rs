@@ -1,10 +1,10 @@
 //! Queries on reference images and runs.
 
-use sqlx::any::AnyRow;
 use sqlx::Row;
+use sqlx::any::AnyRow;
 use uuid::Uuid;
 
-use super::database::{is_unique_violation, Database};
+use super::database::{Database, is_unique_violation};
 use super::sites::{column_u64, from_micros, to_micros};
 use crate::domain::{ImageFormat, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
@@ -85,7 +85,7 @@ impl Database {
                 return Err(Error::AlreadyExists(format!(
                     "reference with index {} in run {} of site {}",
                     reference.index, reference.run, reference.site
-                )))
+                )));
             }
             Err(e) => return Err(e.into()),
         }

@@ -1,10 +1,10 @@
 //! Queries on sites.
 
 use chrono::{DateTime, Utc};
-use sqlx::any::AnyRow;
 use sqlx::Row;
+use sqlx::any::AnyRow;
 
-use super::database::{is_unique_violation, Database};
+use super::database::{Database, is_unique_violation};
 use crate::domain::{Site, SiteId};
 use crate::error::{Error, Result};
 
