@@ -58,6 +58,22 @@ pub async fn postgres_available() -> bool {
     reachable
 }
 
+/// Drops the schemas of test runs older than an hour (tests never share
+/// schemas, so an old one belongs to a finished run).
+async fn drop_stale_schemas(pool: &sqlx::PgPool, now: u64) {
+    let names: Vec<(String,)> =
+        sqlx::query_as("SELECT nspname::text FROM pg_namespace WHERE nspname LIKE 'changedet_test_%'")
+            .fetch_all(pool)
+            .await
+            .unwrap();
+    for (name,) in names {
+        let created: Option<u64> = name.split('_').nth(2).and_then(|t| t.parse().ok());
+        if created.is_some_and(|t| t + 3600 < now) {
+            let _ = sqlx::query(&format!("DROP SCHEMA IF EXISTS {name} CASCADE")).execute(pool).await;
+        }
+    }
+}
+
 /// Where a test server keeps its data, kept across restarts.
 pub struct TestData {
     pub dir: TempDir,
@@ -71,8 +87,10 @@ impl TestData {
         let database_url = match backend {
             Backend::Sqlite => format!("sqlite://{}/changedet.db", dir.path().display()),
             Backend::Postgres => {
-                let schema = format!("t_{}", uuid::Uuid::new_v4().simple());
+                let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs();
+                let schema = format!("changedet_test_{now}_{}", uuid::Uuid::new_v4().simple());
                 let pool = sqlx::PgPool::connect(&postgres_url()).await.expect("PostgreSQL connection");
+                drop_stale_schemas(&pool, now).await;
                 sqlx::query(&format!("CREATE SCHEMA {schema}")).execute(&pool).await.unwrap();
                 pool.close().await;
                 format!("{}?options=-c%20search_path%3D{schema}", postgres_url())
