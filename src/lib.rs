@@ -15,6 +15,7 @@ pub mod index;
 pub mod inference;
 pub mod service;
 pub mod shutdown;
+pub mod sim;
 pub mod startup;
 pub mod storage;
 pub mod telemetry;

@@ -1,4 +1,5 @@
-//! The `changedet` command line: `serve` runs the server.
+//! The `changedet` command line: `serve` runs the server, `sim` renders
+//! simulated data sets.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -23,12 +24,15 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Render simulated sites with reference and live runs and exact ground truth.
+    Sim(changedet::sim::SimArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command.unwrap_or(Command::Serve { config: None }) {
         Command::Serve { config } => serve(config),
+        Command::Sim(args) => changedet::sim::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
