@@ -61,6 +61,7 @@ test: deps lint ## Every test: lint, unit, integration (SQLite and PostgreSQL), 
 
 bench: $(ORT_LIB) ## Benchmarks: pairing index (criterion) and registration load against a running server
 	$(CARGO) bench --bench pairing
+	$(CARGO) bench --bench sim_render
 	bash benches/registration_load.sh
 
 clean-deps: ## Remove the project-local tools

@@ -1,0 +1,151 @@
+"""ONNX export with the DESIGN §3 contract, and the parity check against PyTorch.
+
+Every file carries ``metadata_props`` under the ``changedet.`` prefix (listed in models/README.md) that
+the service checks at load. Inputs are fixed-size except the batch dimension, so the input size in the
+metadata is also the only size the graph accepts.
+
+    python -m changedet_training.export descriptor --checkpoint /work/data/checkpoints/descriptor/last.pt \
+        --out ../models/patch_descriptor.onnx --metrics /work/data/checkpoints/descriptor/eval.json
+    python -m changedet_training.export detector --arch cscdnet-lite \
+        --checkpoint /work/data/checkpoints/detector-lite/last.pt --out ../models/change_detector.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from .models.cscdnet import cscdnet
+from .models.cscdnet_lite import cscdnet_lite
+from .models.patch_descriptor import PatchDescriptor
+from .models.siamese import SiameseChangeNet
+
+OPSET = 17
+CONTRACT_VERSION = "1"
+DESCRIPTOR_SIZE = (480, 640)  # (height, width): the attention grid is 30×40 at this size
+DETECTORS = {"cscdnet": cscdnet, "cscdnet-lite": cscdnet_lite}
+
+
+def descriptor_metadata(model: PatchDescriptor, size: tuple[int, int], extra: dict[str, str]) -> dict[str, str]:
+    return {
+        "changedet.kind": "patch_descriptor",
+        "changedet.version": CONTRACT_VERSION,
+        "changedet.input_height": str(size[0]),
+        "changedet.input_width": str(size[1]),
+        "changedet.stride": str(model.stride),
+        "changedet.dim": str(model.dim),
+        **extra,
+    }
+
+
+def detector_metadata(model: SiameseChangeNet, polarity: str, extra: dict[str, str]) -> dict[str, str]:
+    c = model.config
+    return {
+        "changedet.kind": "change_detector",
+        "changedet.version": CONTRACT_VERSION,
+        "changedet.arch": c.arch,
+        "changedet.input_height": str(c.input_size[0]),
+        "changedet.input_width": str(c.input_size[1]),
+        "changedet.attention_grid": f"{c.attention_grid[0]}x{c.attention_grid[1]}",
+        "changedet.polarity": polarity,
+        **extra,
+    }
+
+
+def _export(model: torch.nn.Module, inputs: dict[str, torch.Tensor], output: str, path: Path,
+            metadata: dict[str, str]) -> None:
+    model.eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        model,
+        tuple(inputs.values()),
+        str(path),
+        input_names=list(inputs),
+        output_names=[output],
+        dynamic_axes={name: {0: "N"} for name in [*inputs, output]},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    proto = onnx.load(str(path))
+    # The exporter leaves some output dims symbolic; inputs are fixed-size, so write them out.
+    with torch.no_grad():
+        shape = model(*inputs.values()).shape
+    for dim, size in zip(proto.graph.output[0].type.tensor_type.shape.dim[1:], shape[1:]):
+        dim.dim_value = size
+    del proto.metadata_props[:]
+    for key, value in metadata.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+
+
+def export_descriptor(model: PatchDescriptor, path: Path, extra: dict[str, str] | None = None,
+                      size: tuple[int, int] = DESCRIPTOR_SIZE) -> dict[str, torch.Tensor]:
+    """Writes ``path``; returns the example inputs used (for the parity check)."""
+    inputs = {"image": torch.rand(1, 3, *size)}
+    _export(model, inputs, "descriptors", path, descriptor_metadata(model, size, extra or {}))
+    return inputs
+
+
+def export_detector(model: SiameseChangeNet, path: Path, polarity: str,
+                    extra: dict[str, str] | None = None) -> dict[str, torch.Tensor]:
+    h, w = model.config.input_size
+    inputs = {
+        "live": torch.rand(1, 3, h, w),
+        "reference": torch.rand(1, 3, h, w),
+        "attention": (torch.rand(1, 1, *model.config.attention_grid) > 0.3).float(),
+    }
+    _export(model, inputs, "change_prob", path, detector_metadata(model, polarity, extra or {}))
+    return inputs
+
+
+def parity(model: torch.nn.Module, path: Path, inputs: dict[str, torch.Tensor]) -> float:
+    """Max |onnxruntime − PyTorch| over the output, on ``inputs`` with a batch of 2 (exercises N)."""
+    batch = {k: torch.cat([v, v.flip(-1)]) for k, v in inputs.items()}
+    with torch.no_grad():
+        expected = model.eval()(*batch.values()).numpy()
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {k: v.numpy() for k, v in batch.items()})
+    return float(np.abs(got - expected).max())
+
+
+def _load_weights(model: torch.nn.Module, checkpoint: Path) -> dict:
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    model.load_state_dict(state["model"])
+    return state.get("extra", {})
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description="Export a trained model to ONNX with changedet metadata")
+    p.add_argument("kind", choices=["descriptor", "detector"])
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--arch", choices=sorted(DETECTORS), default="cscdnet-lite")
+    p.add_argument("--polarity", default="none", help="attention polarity the detector was trained with")
+    p.add_argument("--metrics", type=Path, help="JSON file of metrics to embed as changedet.metrics")
+    p.add_argument("--training", default=None, help="text for changedet.training (default: from checkpoint)")
+    args = p.parse_args(argv)
+
+    model = PatchDescriptor() if args.kind == "descriptor" else DETECTORS[args.arch]()
+    info = _load_weights(model, args.checkpoint)
+    extra = {"changedet.training": args.training or json.dumps(info, sort_keys=True)}
+    if args.metrics:
+        extra["changedet.metrics"] = json.dumps(json.loads(args.metrics.read_text()), sort_keys=True)
+    if args.kind == "descriptor":
+        inputs = export_descriptor(model, args.out, extra)
+    else:
+        inputs = export_detector(model, args.out, args.polarity, extra)
+    diff = parity(model, args.out, inputs)
+    print(f"{args.out}: {args.out.stat().st_size / 1e6:.1f} MB, parity max |Δ| = {diff:.2e}")
+    if diff > 1e-4:
+        raise SystemExit(f"parity check failed: {diff:.2e} > 1e-4")
+
+
+if __name__ == "__main__":
+    main()

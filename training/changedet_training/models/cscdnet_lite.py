@@ -1,0 +1,27 @@
+"""Light CSCDNet for CPU serving (arch ``cscdnet-lite``): same shape, smaller everywhere.
+
+Against the faithful model: one encoder shared by both branches (a Siamese network proper) at a quarter
+of the width and one block per stage, correlation displacements cut from ±20 to ±8 at 1/8 (81 channels)
+and ±6 at 1/2 (49 channels), both with stride 2, and a narrower decoder. Input 384×512 (height×width,
+multiples of 64, the 640×480 aspect ratio). Budget: ≤ 6 GMAC per frame pair, ≤ 25 MB on disk
+(``tests/test_models.py`` checks both).
+"""
+
+from __future__ import annotations
+
+from .siamese import SiameseChangeNet, SiameseConfig
+
+CONFIG = SiameseConfig(
+    arch="cscdnet-lite",
+    widths=(32, 64, 128, 256, 256),
+    blocks=(1, 1, 1, 1, 1),
+    shared_encoder=True,
+    corr_eighth=(8, 2),
+    corr_half=(6, 2),
+    decoder=(128, 128, 96, 64, 32, 24, 12),
+    input_size=(384, 512),
+)
+
+
+def cscdnet_lite() -> SiameseChangeNet:
+    return SiameseChangeNet(CONFIG)

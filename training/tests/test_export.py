@@ -1,0 +1,53 @@
+import onnx
+import pytest
+
+from changedet_training.export import export_descriptor, export_detector, parity
+from changedet_training.models.cscdnet import cscdnet
+from changedet_training.models.cscdnet_lite import cscdnet_lite
+from changedet_training.models.patch_descriptor import PatchDescriptor
+
+
+def metadata(path) -> dict[str, str]:
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+
+
+def io(path) -> tuple[list, list]:
+    graph = onnx.load(str(path), load_external_data=False).graph
+    shape = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]  # noqa: E731
+    return [(v.name, shape(v)) for v in graph.input], [(v.name, shape(v)) for v in graph.output]
+
+
+def test_descriptor_export_contract_and_parity(tmp_path):
+    model = PatchDescriptor().eval()
+    path = tmp_path / "d.onnx"
+    inputs = export_descriptor(model, path, {"changedet.training": "test"})
+    assert parity(model, path, inputs) <= 1e-4
+    meta = metadata(path)
+    assert meta["changedet.kind"] == "patch_descriptor"
+    assert (meta["changedet.stride"], meta["changedet.dim"]) == ("16", "128")
+    assert (meta["changedet.input_height"], meta["changedet.input_width"]) == ("480", "640")
+    assert io(path) == ([("image", ["N", 3, 480, 640])], [("descriptors", ["N", 128, 30, 40])])
+    assert onnx.load(str(path)).opset_import[0].version >= 17
+
+
+def check_detector(model, path):
+    inputs = export_detector(model, path, "none")
+    assert parity(model, path, inputs) <= 1e-4
+    meta = metadata(path)
+    h, w = model.config.input_size
+    assert meta["changedet.kind"] == "change_detector"
+    assert meta["changedet.arch"] == model.config.arch
+    assert meta["changedet.attention_grid"] == "30x40"
+    assert io(path) == (
+        [("live", ["N", 3, h, w]), ("reference", ["N", 3, h, w]), ("attention", ["N", 1, 30, 40])],
+        [("change_prob", ["N", 1, h, w])],
+    )
+
+
+def test_lite_detector_export_contract_and_parity(tmp_path):
+    check_detector(cscdnet_lite().eval(), tmp_path / "lite.onnx")
+
+
+@pytest.mark.slow
+def test_faithful_detector_export_contract_and_parity(tmp_path):
+    check_detector(cscdnet().eval(), tmp_path / "cscdnet.onnx")

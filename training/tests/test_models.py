@@ -1,0 +1,65 @@
+import pytest
+import torch
+from torch import nn
+
+from changedet_training.macs import count_macs
+from changedet_training.models.cscdnet import cscdnet
+from changedet_training.models.cscdnet_lite import cscdnet_lite
+from changedet_training.models.patch_descriptor import PatchDescriptor
+
+
+def params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def test_mac_counter_on_a_known_network():
+    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 4, 1, stride=2), nn.Flatten(),
+                        nn.Linear(4 * 4 * 4, 10))
+    expected = 8 * 8 * 8 * (3 * 9) + 4 * 4 * 4 * 8 + 10 * 64
+    assert count_macs(net, torch.zeros(1, 3, 8, 8)) == expected
+
+
+def test_faithful_cscdnet_has_about_94m_parameters():
+    model = cscdnet()
+    assert 90e6 < params(model) < 98e6
+    assert model.corr_eighth.channels == model.corr_half.channels == 441
+    assert model.encoder_live is not model.encoder_ref  # separate weights
+
+
+def test_faithful_cscdnet_forward_shape():
+    model = cscdnet().eval()
+    x = torch.rand(1, 3, 128, 192)
+    with torch.no_grad():
+        out = model(x, x, torch.ones(1, 1, 30, 40))
+    assert out.shape == (1, 1, 128, 192)
+
+
+def test_lite_fits_its_budget():
+    model = cscdnet_lite().eval()
+    h, w = model.config.input_size
+    assert h % 64 == 0 and w % 64 == 0
+    x = torch.rand(1, 3, h, w)
+    macs = count_macs(model, x, x, torch.ones(1, 1, *model.config.attention_grid))
+    assert macs <= 6e9
+    assert params(model) * 4 <= 25e6  # float32 weights dominate the ONNX file
+
+
+def test_detector_output_is_a_probability_and_attention_matters():
+    torch.manual_seed(0)
+    model = cscdnet_lite().eval()
+    live, ref = torch.rand(1, 3, 128, 192), torch.rand(1, 3, 128, 192)
+    with torch.no_grad():
+        full = model(live, ref, torch.ones(1, 1, 30, 40))
+        masked = model(live, ref, torch.zeros(1, 1, 30, 40))
+    assert full.shape == (1, 1, 128, 192)
+    assert full.min() >= 0 and full.max() <= 1
+    assert not torch.allclose(full, masked)
+
+
+@pytest.mark.parametrize("size", [(480, 640), (64, 96)])
+def test_descriptor_grid_and_norm(size):
+    model = PatchDescriptor().eval()
+    with torch.no_grad():
+        d = model(torch.rand(2, 3, *size))
+    assert d.shape == (2, 128, size[0] // 16, size[1] // 16)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2, size[0] // 16, size[1] // 16))
