@@ -19,3 +19,4 @@ pub mod sim;
 pub mod startup;
 pub mod storage;
 pub mod telemetry;
+pub mod vision;

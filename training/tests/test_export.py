@@ -1,5 +1,7 @@
 import onnx
 import pytest
+import torch
+from torch import nn
 
 from changedet_training.export import export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
@@ -30,11 +32,29 @@ def test_descriptor_export_contract_and_parity(tmp_path):
     assert onnx.load(str(path)).opset_import[0].version >= 17
 
 
+def calibrate_batchnorm(model: nn.Module, *inputs: torch.Tensor) -> nn.Module:
+    """Give BatchNorm the statistics of real activations, as training would.
+
+    With fresh running statistics (mean 0, variance 1) nothing is normalised in eval mode, activations
+    grow with depth through 40 random layers, and the softmax saturates where float32 rounding differs
+    between runtimes: parity would test the initialisation, not the graph.
+    """
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average
+    model.train()
+    with torch.no_grad():
+        model(*inputs)
+    return model.eval()
+
+
 def check_detector(model, path):
+    h, w = model.config.input_size
+    calibrate_batchnorm(model, torch.rand(2, 3, h, w), torch.rand(2, 3, h, w), torch.ones(2, 1, 30, 40))
     inputs = export_detector(model, path, "none")
     assert parity(model, path, inputs) <= 1e-4
     meta = metadata(path)
-    h, w = model.config.input_size
     assert meta["changedet.kind"] == "change_detector"
     assert meta["changedet.arch"] == model.config.arch
     assert meta["changedet.attention_grid"] == "30x40"

@@ -1,0 +1,195 @@
+//! Dense inverse search optical flow (Kroeger, Timofte, Dai, Van Gool, ECCV 2016).
+//!
+//! Stage 1 of the pipeline needs a dense live → reference correspondence on CPU within a request's budget.
+//! DIS is fast because each patch's Gauss–Newton Hessian comes from the fixed template (inverse search),
+//! and accurate enough for viewpoint offsets of a few degrees when run coarse-to-fine:
+//!
+//! 1. both frames go into factor-2 pyramids; without a caller prior, an exhaustive search of the dominant
+//!    translation on a coarse level's edges stands in for one (an addition to DIS: fine indoor textures
+//!    vanish at the coarsest levels, so a yaw offset of tens of pixels is otherwise missed);
+//! 2. at each level, from coarsest to [`DisParams::finest_level`], patches on a regular grid are refined by
+//!    inverse-compositional Lucas–Kanade, starting from the coarser level's flow and from the displacement
+//!    the homography prior predicts, whichever fits better; the Gauss–Newton step is damped where the
+//!    patch is textureless ([`DisParams::min_gradient`]) so it does not drift with sensor noise;
+//! 3. optionally, weakly textured patches are filled from their grid neighbours
+//!    ([`DisParams::propagation_iterations`]);
+//! 4. the patch displacements are densified per pixel (residual- and texture-weighted average) and
+//!    optionally smoothed by a few variational sweeps.
+//!
+//! The defaults were chosen on the project's simulator (`examples/flow_eval.rs`): stopping at level 1
+//! (half resolution) and upsampling was both more accurate and 3× faster than refining at full
+//! resolution, and grid propagation and variational refinement did not lower the median error there.
+//!
+//! Convention: the flow maps each target (live) pixel to the source (reference): `source_xy = target_xy +
+//! flow`, pixel centres at integer coordinates (see [`crate::vision::image`]).
+
+mod densify;
+mod global;
+mod patch;
+mod variational;
+
+use super::filter::{gaussian_blur, sobel};
+use super::image::{GrayImage, Image};
+use super::pyramid::Pyramid;
+use super::ransac::Homography;
+use densify::{PatchGrid, densify, propagate};
+use patch::{Template, axis_origins};
+use rayon::prelude::*;
+
+/// Per-pixel displacement `[dx, dy]` from the target grid to the source image.
+pub type FlowField = Image<[f32; 2]>;
+
+/// Tuning of [`dense_flow`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DisParams {
+    /// Patch side in pixels (at every level).
+    pub patch_size: usize,
+    /// Distance between patch origins; `patch_size / 2` is 50 % overlap, `patch_size / 4` is 75 %.
+    pub patch_stride: usize,
+    /// Gauss–Newton iterations per patch.
+    pub iterations: usize,
+    /// Gradient magnitude (intensity in `[0, 1]` per pixel) below which a patch direction counts as
+    /// textureless; damps the Gauss–Newton step and sets the patch confidence.
+    pub min_gradient: f32,
+    /// Jacobi sweeps per level that fill weakly textured patches from their grid neighbours (0 = off).
+    pub propagation_iterations: usize,
+    /// Most pyramid levels (the coarsest is used first).
+    pub max_levels: usize,
+    /// A level is built only while its shorter side stays at least this long.
+    pub min_level_side: usize,
+    /// Finest level refined; the flow is upsampled from there (0 = full resolution).
+    pub finest_level: usize,
+    /// Gaussian pre-blur of both inputs, pixels (0 = none); suppresses sensor noise.
+    pub blur_sigma: f32,
+    /// Variational refinement sweeps per level (0 = off).
+    pub variational_iterations: usize,
+    /// Smoothness weight of the variational refinement.
+    pub variational_alpha: f32,
+    /// Without a caller prior: radius (pixels at [`DisParams::global_search_level`]) of the exhaustive
+    /// translation search that seeds the pyramid instead (0 = off, start from zero flow).
+    pub global_search_radius: usize,
+    /// Pyramid level of the global translation search (clamped to the coarsest level).
+    pub global_search_level: usize,
+}
+
+impl Default for DisParams {
+    fn default() -> Self {
+        Self {
+            patch_size: 8,
+            patch_stride: 4,
+            iterations: 12,
+            min_gradient: 0.005,
+            propagation_iterations: 0,
+            max_levels: 6,
+            min_level_side: 16,
+            finest_level: 1,
+            blur_sigma: 0.8,
+            variational_iterations: 0,
+            variational_alpha: 0.02,
+            global_search_radius: 12,
+            global_search_level: 3,
+        }
+    }
+}
+
+/// Flow `f` at level `l + 1` to level `l` of size `w × h`: `2 f(x / 2)`.
+fn upsample(flow: &FlowField, w: usize, h: usize, factor: f32) -> FlowField {
+    let mut out = vec![[0.0f32; 2]; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let f = flow.sample_clamped(x as f32 / factor, y as f32 / factor);
+            *o = [f[0] * factor, f[1] * factor];
+        }
+    });
+    Image::from_vec(w, h, out).expect("same size")
+}
+
+/// Displacement that homography `h` (target → source) predicts at `p`.
+fn prior_flow(h: &Homography, p: [f32; 2]) -> Option<[f32; 2]> {
+    let q = h.apply([f64::from(p[0]), f64::from(p[1])])?;
+    Some([(q[0] - f64::from(p[0])) as f32, (q[1] - f64::from(p[1])) as f32])
+}
+
+/// One pyramid level: refine patches from `init` and densify.
+fn level_flow(
+    target: &GrayImage,
+    source: &GrayImage,
+    init: &FlowField,
+    prior: Option<&Homography>,
+    params: &DisParams,
+) -> FlowField {
+    let p = params.patch_size.min(target.width()).min(target.height()).max(2);
+    let xs = axis_origins(target.width(), p, params.patch_stride);
+    let ys = axis_origins(target.height(), p, params.patch_stride);
+    let (gx, gy) = sobel(target);
+    let mut patches: Vec<_> = (0..xs.len() * ys.len())
+        .into_par_iter()
+        .map(|i| {
+            let origin = (xs[i % xs.len()], ys[i / xs.len()]);
+            let tpl = Template::new(target, &gx, &gy, origin, p, params.min_gradient);
+            let c = tpl.centre();
+            let from_coarse = init.sample_clamped(c[0], c[1]);
+            match prior.and_then(|h| prior_flow(h, c)) {
+                Some(from_prior) => tpl.refine(source, &[from_coarse, from_prior], params.iterations),
+                None => tpl.refine(source, &[from_coarse], params.iterations),
+            }
+        })
+        .collect();
+    propagate(&mut patches, xs.len(), ys.len(), params.propagation_iterations);
+    let dense = densify(target, source, &PatchGrid { xs: &xs, ys: &ys, p, patches: &patches });
+    variational::refine(target, source, &dense, params.variational_alpha, params.variational_iterations)
+}
+
+/// Dense flow from `target` (live) to `source` (reference): `source_xy = target_xy + flow`.
+///
+/// `prior`, when given, is a homography taking target pixels to source pixels (full resolution); it seeds
+/// the coarsest level and competes with the coarse-to-fine initialisation of every patch. Without one, a
+/// global translation search (see [`DisParams::global_search_radius`]) provides it. Both images must
+/// have the same size; otherwise the result is a zero flow of the target's size.
+pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homography>, params: &DisParams) -> FlowField {
+    let (w, h) = (target.width(), target.height());
+    if (w, h) != (source.width(), source.height()) || w == 0 || h == 0 {
+        return FlowField::new(w, h, [0.0, 0.0]);
+    }
+    let (t, s) = rayon::join(|| gaussian_blur(target, params.blur_sigma), || gaussian_blur(source, params.blur_sigma));
+    let min_side = params.min_level_side.max(params.patch_size);
+    let (tp, sp) = rayon::join(
+        || Pyramid::build(&t, params.max_levels, min_side),
+        || Pyramid::build(&s, params.max_levels, min_side),
+    );
+    let coarsest = tp.len() - 1;
+    let finest = params.finest_level.min(coarsest);
+    let searched = match prior {
+        Some(_) => None,
+        None if params.global_search_radius > 0 => {
+            let l = params.global_search_level.min(coarsest);
+            global::best_translation(tp.level(l), sp.level(l), params.global_search_radius).map(|d| {
+                let s = f64::from(1u32 << l);
+                Homography::translation(f64::from(d[0]) * s, f64::from(d[1]) * s)
+            })
+        }
+        None => None,
+    };
+    let prior = prior.or(searched.as_ref());
+    let mut flow: Option<FlowField> = None;
+    for l in (finest..=coarsest).rev() {
+        let (tl, sl) = (tp.level(l), sp.level(l));
+        let scale = 0.5f64.powi(l as i32);
+        let prior_l = prior.map(|hm| hm.scaled(scale));
+        let init = match &flow {
+            Some(f) => upsample(f, tl.width(), tl.height(), 2.0),
+            None => match &prior_l {
+                Some(hm) => FlowField::from_fn_par(tl.width(), tl.height(), |x, y| {
+                    prior_flow(hm, [x as f32, y as f32]).unwrap_or([0.0, 0.0])
+                }),
+                None => FlowField::new(tl.width(), tl.height(), [0.0, 0.0]),
+            },
+        };
+        flow = Some(level_flow(tl, sl, &init, prior_l.as_ref(), params));
+    }
+    let flow = flow.expect("at least one level");
+    if finest == 0 { flow } else { upsample(&flow, w, h, (1usize << finest) as f32) }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,135 @@
+//! Synthetic checks of the flow and of the stage-1 pipeline built on it.
+//!
+//! Images are rendered from a continuous texture (a sum of sinusoids of many orientations and scales), so a
+//! target can be generated exactly for any known warp: `target(x) = texture(G(x))`, `source = texture`,
+//! true flow `G(x) − x`.
+
+use super::*;
+use crate::vision::uncertainty::{UncertaintyParams, align, forward_backward_error};
+use nalgebra::Matrix3;
+
+fn texture(x: f32, y: f32) -> f32 {
+    let mut v = 0.5;
+    for k in 0..24 {
+        let kf = k as f32;
+        let freq = 0.03 + 0.02 * kf;
+        let ang = kf * 2.399_963; // golden angle spreads orientations
+        let phase = kf * kf * 0.37;
+        v += 0.3 / (k as f32 + 3.0).sqrt() * (freq * (ang.cos() * x + ang.sin() * y) + phase).sin();
+    }
+    v
+}
+
+fn render(w: usize, h: usize, g: impl Fn(f32, f32) -> [f32; 2]) -> GrayImage {
+    GrayImage::from_fn(w, h, |x, y| {
+        let p = g(x as f32, y as f32);
+        texture(p[0], p[1])
+    })
+}
+
+/// Mean end-point error over pixels at least `margin` from the border.
+fn interior_epe(flow: &FlowField, truth: impl Fn(f32, f32) -> [f32; 2], margin: usize) -> f32 {
+    let (mut s, mut n) = (0.0, 0);
+    for y in margin..flow.height() - margin {
+        for x in margin..flow.width() - margin {
+            let f = flow.get(x, y);
+            let t = truth(x as f32, y as f32);
+            s += ((f[0] - t[0]).powi(2) + (f[1] - t[1]).powi(2)).sqrt();
+            n += 1;
+        }
+    }
+    s / n as f32
+}
+
+#[test]
+fn recovers_a_subpixel_translation() {
+    let (dx, dy) = (3.3f32, -2.7f32);
+    let source = render(160, 128, |x, y| [x, y]);
+    let target = render(160, 128, |x, y| [x + dx, y + dy]);
+    let flow = dense_flow(&target, &source, None, &DisParams::default());
+    let epe = interior_epe(&flow, |_, _| [dx, dy], 12);
+    assert!(epe < 0.3, "EPE {epe}");
+}
+
+#[test]
+fn recovers_a_homography_with_and_without_variational_refinement() {
+    let h = Homography(Matrix3::new(1.02, 0.01, 2.0, -0.015, 0.99, 1.5, 5e-5, -3e-5, 1.0));
+    let g = |x: f32, y: f32| {
+        let q = h.apply([f64::from(x), f64::from(y)]).unwrap();
+        [q[0] as f32, q[1] as f32]
+    };
+    let source = render(160, 128, |x, y| [x, y]);
+    let target = render(160, 128, g);
+    let truth = |x: f32, y: f32| {
+        let q = g(x, y);
+        [q[0] - x, q[1] - y]
+    };
+    for variational_iterations in [0, 10] {
+        let params = DisParams { variational_iterations, ..DisParams::default() };
+        let flow = dense_flow(&target, &source, None, &params);
+        let epe = interior_epe(&flow, truth, 12);
+        assert!(epe < 0.3, "EPE {epe} with {variational_iterations} variational sweeps");
+    }
+}
+
+#[test]
+fn a_homography_prior_recovers_a_large_shift() {
+    let (dx, dy) = (41.0f32, -17.5f32);
+    let source = render(192, 144, |x, y| [x, y]);
+    let target = render(192, 144, |x, y| [x + dx, y + dy]);
+    let prior = Homography::translation(39.0, -16.0);
+    let params = DisParams { max_levels: 2, ..DisParams::default() };
+    let flow = dense_flow(&target, &source, Some(&prior), &params);
+    let truth = |_: f32, _: f32| [dx, dy];
+    // Pixels whose correspondence stays inside the source.
+    let (mut s, mut n) = (0.0, 0);
+    for y in 30..120 {
+        for x in 8..140 {
+            let f = flow.get(x, y);
+            s += ((f[0] - truth(0.0, 0.0)[0]).powi(2) + (f[1] - truth(0.0, 0.0)[1]).powi(2)).sqrt();
+            n += 1;
+        }
+    }
+    assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
+}
+
+#[test]
+fn pure_shift_is_forward_backward_consistent_and_certain() {
+    let (dx, dy) = (2.4f32, 1.6f32);
+    let source = render(160, 128, |x, y| [x, y]);
+    let target = render(160, 128, |x, y| [x + dx, y + dy]);
+    let a = align(&target, &source, None, &DisParams::default(), &UncertaintyParams::default()).unwrap();
+    let fb = forward_backward_error(&a.flow, &a.backward);
+    let mut interior: Vec<f32> = Vec::new();
+    let mut unc: Vec<f32> = Vec::new();
+    for y in 12..110 {
+        for x in 12..140 {
+            interior.push(fb.get(x, y));
+            unc.push(a.uncertainty.get(x, y));
+        }
+    }
+    interior.sort_by(f32::total_cmp);
+    unc.sort_by(f32::total_cmp);
+    assert!(interior[interior.len() / 2] < 0.05, "median FB {}", interior[interior.len() / 2]);
+    assert!(unc[unc.len() * 9 / 10] < 0.2, "90th percentile uncertainty {}", unc[unc.len() * 9 / 10]);
+    // The right-most columns map outside the source.
+    assert_eq!(a.uncertainty.get(159, 60), 1.0);
+    assert!(a.uncertainty.data().iter().all(|u| (0.0..=1.0).contains(u)));
+}
+
+#[test]
+fn the_global_search_recovers_a_large_shift_without_a_prior() {
+    let (dx, dy) = (30.0f32, -12.0f32);
+    let source = render(192, 144, |x, y| [x, y]);
+    let target = render(192, 144, |x, y| [x + dx, y + dy]);
+    let flow = dense_flow(&target, &source, None, &DisParams::default());
+    let (mut s, mut n) = (0.0, 0);
+    for y in 20..130 {
+        for x in 8..150 {
+            let f = flow.get(x, y);
+            s += (f[0] - dx).hypot(f[1] - dy);
+            n += 1;
+        }
+    }
+    assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
+}
