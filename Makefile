@@ -20,7 +20,7 @@ export PATH := $(DEPS)/bin:$(PATH)
 .PHONY: help deps run test lint fmt bench clean-deps
 
 help: ## List the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-18s %s\n", $$1, $$2}'
 
 deps: $(ORT_LIB) $(GRPCURL) ## Install ONNX Runtime and grpcurl into .deps/
 
@@ -66,3 +66,52 @@ bench: $(ORT_LIB) ## Benchmarks: pairing index (criterion) and registration load
 
 clean-deps: ## Remove the project-local tools
 	rm -rf $(DEPS)
+
+# ---- Model toolkit (training/): see models/README.md. ----
+# PyTorch and friends go into the git-ignored .venv/ at the repo root; `make test` never needs them.
+VENV        := $(CURDIR)/.venv
+VPY         := $(VENV)/bin/python
+SIM         ?= $(CARGO) run --quiet --release --bin changedet -- sim
+MODEL_DATA  ?= $(CURDIR)/data/training
+CKPT        ?= $(MODEL_DATA)/checkpoints
+
+.PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector
+
+$(VPY): training/requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install --quiet -r training/requirements.txt
+	$(VPY) -c 'import torch, onnxruntime; torch.nn.Conv2d(3, 4, 3)(torch.rand(1, 3, 8, 8)).sum().backward()'
+	touch $(VPY)
+
+models-env: $(VPY) ## Python virtual environment for training/ (PyTorch, ~7 GB with its CUDA libraries)
+
+training-test: $(VPY) ## Fast tests of training/ (pytest; 16 s idle, ~3 min under load)
+	cd training && $(VPY) -m pytest -q
+
+training-test-all: $(VPY) ## All tests of training/, including the faithful 95M-parameter CSCDNet export
+	cd training && $(VPY) -m pytest -q -m ''
+
+$(MODEL_DATA)/sim-train/manifest.json:
+	$(SIM) --preset small --out $(MODEL_DATA)/sim-train --seed 2 --domains flooring,store --live-runs 6 --live-frames 30
+
+$(MODEL_DATA)/sim-small/manifest.json:
+	$(SIM) --preset small --out $(MODEL_DATA)/sim-small --seed 1
+
+train-descriptor: $(VPY) $(MODEL_DATA)/sim-train/manifest.json ## Train the patch descriptor (resumable; 13 min idle, ~70 min under load)
+	cd training && $(VPY) -m changedet_training.train_descriptor --data $(MODEL_DATA)/sim-train \
+	  --domains flooring,store --run $(CKPT)/descriptor --steps 900
+
+eval-descriptor: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## MNN precision/recall on unseen domains vs raw pixels
+	cd training && $(VPY) -m changedet_training.eval_descriptor --data $(MODEL_DATA)/sim-small \
+	  --domains office,hallway,flooring,store --checkpoint $(CKPT)/descriptor/last.pt --out $(CKPT)/descriptor/eval.json
+
+train-detector: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
+	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
+	  --warp gt-flow --run $(CKPT)/detector-lite-dev --steps 120 --batch 2
+
+export: $(VPY) eval-descriptor ## Write models/*.onnx from the checkpoints (re-evaluates the descriptor; parity-checked)
+	cd training && $(VPY) -m changedet_training.export descriptor --checkpoint $(CKPT)/descriptor/last.pt \
+	  --out ../models/patch_descriptor.onnx --metrics $(CKPT)/descriptor/eval.json
+	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity none \
+	  --checkpoint $(CKPT)/detector-lite-dev/last.pt --metrics $(CKPT)/detector-lite-dev/metrics.json \
+	  --out ../models/change_detector.onnx

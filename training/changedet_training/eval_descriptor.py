@@ -11,16 +11,16 @@ cell) of where the live cell's surface really lands.
 
 The baseline describes each 16×16 cell by its raw RGB pixels, minus their mean, L2-normalised.
 
-    python -m changedet_training.eval_descriptor --data /work/data/sim-small \
-        --domains office,hallway --checkpoint /work/data/checkpoints/descriptor/last.pt
+    python -m changedet_training.eval_descriptor --data ../data/training/sim-small \
+        --domains office,hallway --checkpoint ../data/training/checkpoints/descriptor/last.pt
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -53,8 +53,9 @@ def mutual_nearest(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torc
     return i[keep], ab[keep]
 
 
-def evaluate(describe: Describer, dataset: Dataset, domain: str, tolerance: float,
-             cache: FrameCache) -> dict[str, float]:
+def evaluate(
+    describe: Describer, dataset: Dataset, domain: str, tolerance: float, cache: FrameCache
+) -> dict[str, float]:
     k = dataset.camera.intrinsics
     centres = grid_centres(k.width, k.height, STRIDE)
     correct = judged = with_truth = matches = 0
@@ -107,10 +108,11 @@ def main(argv: list[str] | None = None) -> None:
             "raw_pixels": evaluate(raw_patches, dataset, domain, args.tolerance, cache),
         }
         for name, r in results[domain].items():
-            print(f"{domain:9s} {name:11s} precision {r['precision']:.3f} recall {r['recall']:.3f} "
-                  f"({r['mnn_matches']} MNN matches, {r['frames']} frames)")
-    summary = {"data": str(args.data), "data_seed": dataset.seed, "tolerance_px": args.tolerance,
-               "domains": results}
+            print(
+                f"{domain:9s} {name:11s} precision {r['precision']:.3f} recall {r['recall']:.3f} "
+                f"({r['mnn_matches']} MNN matches, {r['frames']} frames)"
+            )
+    summary = {"data": str(args.data), "data_seed": dataset.seed, "tolerance_px": args.tolerance, "domains": results}
     if args.out:
         args.out.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
 

@@ -4,10 +4,10 @@ Every file carries ``metadata_props`` under the ``changedet.`` prefix (listed in
 the service checks at load. Inputs are fixed-size except the batch dimension, so the input size in the
 metadata is also the only size the graph accepts.
 
-    python -m changedet_training.export descriptor --checkpoint /work/data/checkpoints/descriptor/last.pt \
-        --out ../models/patch_descriptor.onnx --metrics /work/data/checkpoints/descriptor/eval.json
+    python -m changedet_training.export descriptor --checkpoint ../data/training/checkpoints/descriptor/last.pt \
+        --out ../models/patch_descriptor.onnx --metrics ../data/training/checkpoints/descriptor/eval.json
     python -m changedet_training.export detector --arch cscdnet-lite \
-        --checkpoint /work/data/checkpoints/detector-lite/last.pt --out ../models/change_detector.onnx
+        --checkpoint ../data/training/checkpoints/detector-lite/last.pt --out ../models/change_detector.onnx
 """
 
 from __future__ import annotations
@@ -58,8 +58,9 @@ def detector_metadata(model: SiameseChangeNet, polarity: str, extra: dict[str, s
     }
 
 
-def _export(model: torch.nn.Module, inputs: dict[str, torch.Tensor], output: str, path: Path,
-            metadata: dict[str, str]) -> None:
+def _export(
+    model: torch.nn.Module, inputs: dict[str, torch.Tensor], output: str, path: Path, metadata: dict[str, str]
+) -> None:
     model.eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
@@ -85,16 +86,18 @@ def _export(model: torch.nn.Module, inputs: dict[str, torch.Tensor], output: str
     onnx.save(proto, str(path))
 
 
-def export_descriptor(model: PatchDescriptor, path: Path, extra: dict[str, str] | None = None,
-                      size: tuple[int, int] = DESCRIPTOR_SIZE) -> dict[str, torch.Tensor]:
+def export_descriptor(
+    model: PatchDescriptor, path: Path, extra: dict[str, str] | None = None, size: tuple[int, int] = DESCRIPTOR_SIZE
+) -> dict[str, torch.Tensor]:
     """Writes ``path``; returns the example inputs used (for the parity check)."""
     inputs = {"image": torch.rand(1, 3, *size)}
     _export(model, inputs, "descriptors", path, descriptor_metadata(model, size, extra or {}))
     return inputs
 
 
-def export_detector(model: SiameseChangeNet, path: Path, polarity: str,
-                    extra: dict[str, str] | None = None) -> dict[str, torch.Tensor]:
+def export_detector(
+    model: SiameseChangeNet, path: Path, polarity: str, extra: dict[str, str] | None = None
+) -> dict[str, torch.Tensor]:
     h, w = model.config.input_size
     inputs = {
         "live": torch.rand(1, 3, h, w),

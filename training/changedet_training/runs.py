@@ -35,8 +35,9 @@ def setup_log(run_dir: Path) -> logging.Logger:
     return log
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, optimiser: torch.optim.Optimizer, step: int,
-                    rng: random.Random, extra: dict) -> None:
+def save_checkpoint(
+    path: Path, model: torch.nn.Module, optimiser: torch.optim.Optimizer, step: int, rng: random.Random, extra: dict
+) -> None:
     """Write to a temporary file and rename, so a kill mid-write never leaves a broken checkpoint."""
     state = {
         "model": model.state_dict(),
@@ -52,8 +53,9 @@ def save_checkpoint(path: Path, model: torch.nn.Module, optimiser: torch.optim.O
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path, model: torch.nn.Module, optimiser: torch.optim.Optimizer | None,
-                    rng: random.Random) -> tuple[int, dict]:
+def load_checkpoint(
+    path: Path, model: torch.nn.Module, optimiser: torch.optim.Optimizer | None, rng: random.Random
+) -> tuple[int, dict]:
     """Restore everything ``save_checkpoint`` wrote; returns (step, extra)."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     model.load_state_dict(state["model"])

@@ -6,13 +6,14 @@ descriptor to pick the cell its surface lands in among all cells of the other fr
 directions). Cells next to the true one are left out of the negatives: they overlap it, and the attention
 stage's RANSAC tolerates a one-cell error.
 
-    python -m changedet_training.train_descriptor --data /work/data/sim-train \
-        --domains flooring,store --run /work/data/checkpoints/descriptor --steps 2400
+    python -m changedet_training.train_descriptor --data ../data/training/sim-train \
+        --domains flooring,store --run ../data/training/checkpoints/descriptor --steps 900
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -20,17 +21,29 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from .data.geometry import grid_centres
 from .data.patches import FrameCache, cell_matches, photometric_jitter, to_tensor, training_pairs
 from .data.sim import Dataset
-from .data.geometry import grid_centres
 from .models.patch_descriptor import PatchDescriptor
 from .runs import load_checkpoint, save_checkpoint, seed_everything, setup_log
 
 TEMPERATURE = 0.07
 
 
-def nce_loss(desc_a: torch.Tensor, desc_b: torch.Tensor, uv_b: torch.Tensor, valid: torch.Tensor,
-             centres: torch.Tensor, stride: int) -> torch.Tensor:
+def cosine_lr(step: int, steps: int, base: float) -> float:
+    """Learning rate at ``step``: a closed form, so a resumed run follows the same schedule (replaying a
+    torch scheduler on top of the restored optimiser's learning rate does not)."""
+    return base * 0.5 * (1.0 + math.cos(math.pi * step / steps))
+
+
+def nce_loss(
+    desc_a: torch.Tensor,
+    desc_b: torch.Tensor,
+    uv_b: torch.Tensor,
+    valid: torch.Tensor,
+    centres: torch.Tensor,
+    stride: int,
+) -> torch.Tensor:
     """InfoNCE of A's cells against all of B's cells; target = the cell nearest to the correspondence.
 
     desc_*: [D, h, w]; uv_b: [h*w, 2] landing points in B; valid: [h*w]; centres: [h*w, 2] of B's grid.
@@ -51,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--domains", default="flooring,store")
     p.add_argument("--run", type=Path, required=True, help="run directory: checkpoints and train.log")
-    p.add_argument("--steps", type=int, default=2400)
+    p.add_argument("--steps", type=int, default=900)
     p.add_argument("--batch", type=int, default=2, help="frame pairs per step")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -71,17 +84,20 @@ def main(argv: list[str] | None = None) -> None:
     stride = model.stride
     centres = torch.from_numpy(grid_centres(k.width, k.height, stride)).float()
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.steps)
     step = 0
     ckpt = args.run / "last.pt"
     if ckpt.exists():
         step, _ = load_checkpoint(ckpt, model, optimiser, rng)
-        for _ in range(step):
-            schedule.step()
         log.info("resumed at step %d", step)
     else:
-        log.info("start: data=%s seed=%d domains=%s pairs=%d args=%s", args.data, dataset.seed, domains,
-                 len(pairs), vars(args))
+        log.info(
+            "start: data=%s seed=%d domains=%s pairs=%d args=%s",
+            args.data,
+            dataset.seed,
+            domains,
+            len(pairs),
+            vars(args),
+        )
     cache = FrameCache()
     model.train()
     started = time.monotonic()
@@ -96,28 +112,35 @@ def main(argv: list[str] | None = None) -> None:
             ab = cell_matches(a, b, dataset, stride, cache)
             ba = cell_matches(b, a, dataset, stride, cache)
             matches.append((ab, ba))
+        for group in optimiser.param_groups:
+            group["lr"] = cosine_lr(step, args.steps, args.lr)
         desc = model(torch.stack(images))
         losses = []
         for i, (ab, ba) in enumerate(matches):
             da, db = desc[2 * i], desc[2 * i + 1]
-            for (q, kd, m) in ((da, db, ab), (db, da, ba)):
-                losses.append(nce_loss(q, kd, torch.from_numpy(m.uv_b).float(), torch.from_numpy(m.valid),
-                                       centres, stride))
+            for q, kd, m in ((da, db, ab), (db, da, ba)):
+                losses.append(
+                    nce_loss(q, kd, torch.from_numpy(m.uv_b).float(), torch.from_numpy(m.valid), centres, stride)
+                )
         loss = torch.stack(losses).mean()
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        schedule.step()
         step += 1
         bar.update(1)
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if step % 20 == 0:
-            log.info("step %d loss %.4f lr %.2e", step, loss.item(), schedule.get_last_lr()[0])
+            log.info("step %d loss %.4f lr %.2e", step, loss.item(), optimiser.param_groups[0]["lr"])
         out_of_time = args.max_minutes is not None and time.monotonic() - started > 60 * args.max_minutes
         if step % args.checkpoint_every == 0 or step == args.steps or out_of_time:
-            save_checkpoint(ckpt, model, optimiser, step, rng,
-                            {"data": str(args.data), "data_seed": dataset.seed, "domains": domains,
-                             "seed": args.seed})
+            save_checkpoint(
+                ckpt,
+                model,
+                optimiser,
+                step,
+                rng,
+                {"data": str(args.data), "data_seed": dataset.seed, "domains": domains, "seed": args.seed},
+            )
         if out_of_time:
             log.info("stopping at step %d (max-minutes); run again to resume", step)
             break

@@ -7,8 +7,8 @@ on the validation runs).
 Only the development data source exists so far (``--warp gt-flow``: ground-truth flow warping,
 attention = ones; see ``data/detector.py``). A model trained this way is labelled so in its metadata.
 
-    python -m changedet_training.train_detector --data /work/data/sim-small --arch cscdnet-lite \
-        --warp gt-flow --run /work/data/checkpoints/detector-lite-dev --steps 300
+    python -m changedet_training.train_detector --data ../data/training/sim-small --arch cscdnet-lite \
+        --warp gt-flow --run ../data/training/checkpoints/detector-lite-dev --steps 120
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, threshold: 
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
-            live, ref, att, mask = collate(samples[i:i + batch])
+            live, ref, att, mask = collate(samples[i : i + batch])
             pred = model(live, ref, att)[:, 0] >= threshold
             truth = mask.bool()
             tp += int((pred & truth).sum())
@@ -43,21 +43,29 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, threshold: 
     model.train()
     precision = tp / max(tp + fp, 1)
     recall = tp / max(tp + fn, 1)
-    return {"precision": precision, "recall": recall,
-            "f1": 2 * precision * recall / max(precision + recall, 1e-12), "frames": len(samples)}
+    return {
+        "precision": precision,
+        "recall": recall,
+        "f1": 2 * precision * recall / max(precision + recall, 1e-12),
+        "frames": len(samples),
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--arch", choices=sorted(DETECTORS), default="cscdnet-lite")
-    p.add_argument("--warp", choices=["gt-flow"], required=True,
-                   help="data source; gt-flow is the development source (no changedet preprocess yet)")
+    p.add_argument(
+        "--warp",
+        choices=["gt-flow"],
+        required=True,
+        help="data source; gt-flow is the development source (no changedet preprocess yet)",
+    )
     p.add_argument("--domains", default="flooring,store,office,hallway")
     p.add_argument("--val-run", default="live01", help="live run held out for validation in every domain")
     p.add_argument("--run", type=Path, required=True)
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--steps", type=int, default=120)
+    p.add_argument("--batch", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -76,8 +84,16 @@ def main(argv: list[str] | None = None) -> None:
     train = gt_flow_samples(dataset, domains, live_runs - {args.val_run}, cfg.input_size, cfg.attention_grid)
     val = gt_flow_samples(dataset, domains, {args.val_run}, cfg.input_size, cfg.attention_grid)
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
-    info = {"arch": cfg.arch, "data": str(args.data), "data_seed": dataset.seed, "domains": domains,
-            "val_run": args.val_run, "seed": args.seed, "warp": args.warp, "label": DEV_LABEL}
+    info = {
+        "arch": cfg.arch,
+        "data": str(args.data),
+        "data_seed": dataset.seed,
+        "domains": domains,
+        "val_run": args.val_run,
+        "seed": args.seed,
+        "warp": args.warp,
+        "label": DEV_LABEL,
+    }
     step = 0
     ckpt = args.run / "last.pt"
     if ckpt.exists():

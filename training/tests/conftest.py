@@ -62,8 +62,13 @@ def tiny_dataset(tmp_path_factory) -> Path:
             name = f"{i:06d}.png"
             Image.fromarray(rgb).save(d / "rgb" / name)
             Image.fromarray((depth * 1000).round().astype(np.uint16)).save(d / "depth" / name)
-            frame = {"index": i, "pose": {"x": x, "y": y, "yaw": yaw}, "slam_pose": {"x": x, "y": y, "yaw": yaw},
-                     "rgb": f"flooring/{run}/rgb/{name}", "depth": f"flooring/{run}/depth/{name}"}
+            frame = {
+                "index": i,
+                "pose": {"x": x, "y": y, "yaw": yaw},
+                "slam_pose": {"x": x, "y": y, "yaw": yaw},
+                "rgb": f"flooring/{run}/rgb/{name}",
+                "depth": f"flooring/{run}/depth/{name}",
+            }
             if run.startswith("live"):
                 mask = np.zeros((HEIGHT, WIDTH), np.uint8)
                 mask[80:100, 90:120] = 255
@@ -73,7 +78,11 @@ def tiny_dataset(tmp_path_factory) -> Path:
             frames.append(frame)
         runs.append({"id": run, "kind": "live" if run.startswith("live") else "reference", "frames": frames})
     manifest = {
-        "format_version": 1, "generator": "tests", "seed": 7, "preset": "tiny", "config": {},
+        "format_version": 1,
+        "generator": "tests",
+        "seed": 7,
+        "preset": "tiny",
+        "config": {},
         "camera": {"intrinsics": INTRINSICS, "height_m": CAMERA_HEIGHT, "pitch_rad": PITCH},
         "domains": [{"domain": "flooring", "site_seed": 1, "runs": runs}],
     }

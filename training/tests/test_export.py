@@ -1,3 +1,5 @@
+import dataclasses
+
 import onnx
 import pytest
 import torch
@@ -5,8 +7,10 @@ from torch import nn
 
 from changedet_training.export import export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
+from changedet_training.models.cscdnet_lite import CONFIG as LITE
 from changedet_training.models.cscdnet_lite import cscdnet_lite
 from changedet_training.models.patch_descriptor import PatchDescriptor
+from changedet_training.models.siamese import SiameseChangeNet
 
 
 def metadata(path) -> dict[str, str]:
@@ -15,7 +19,7 @@ def metadata(path) -> dict[str, str]:
 
 def io(path) -> tuple[list, list]:
     graph = onnx.load(str(path), load_external_data=False).graph
-    shape = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]  # noqa: E731
+    shape = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
     return [(v.name, shape(v)) for v in graph.input], [(v.name, shape(v)) for v in graph.output]
 
 
@@ -66,6 +70,12 @@ def check_detector(model, path):
 
 def test_lite_detector_export_contract_and_parity(tmp_path):
     check_detector(cscdnet_lite().eval(), tmp_path / "lite.onnx")
+
+
+def test_attention_resize_agrees_with_onnxruntime_at_the_faithful_size(tmp_path):
+    """At 640×512 the 30×40 grid is resized to 64×80, where float-scaled nearest resizing goes wrong."""
+    model = SiameseChangeNet(dataclasses.replace(LITE, input_size=(512, 640)))
+    check_detector(model.eval(), tmp_path / "lite-640.onnx")
 
 
 @pytest.mark.slow

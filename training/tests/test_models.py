@@ -1,11 +1,13 @@
 import pytest
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from changedet_training.macs import count_macs
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import cscdnet_lite
 from changedet_training.models.patch_descriptor import PatchDescriptor
+from changedet_training.models.siamese import resize_nearest
 
 
 def params(model: nn.Module) -> int:
@@ -13,8 +15,9 @@ def params(model: nn.Module) -> int:
 
 
 def test_mac_counter_on_a_known_network():
-    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 4, 1, stride=2), nn.Flatten(),
-                        nn.Linear(4 * 4 * 4, 10))
+    net = nn.Sequential(
+        nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 4, 1, stride=2), nn.Flatten(), nn.Linear(4 * 4 * 4, 10)
+    )
     expected = 8 * 8 * 8 * (3 * 9) + 4 * 4 * 4 * 8 + 10 * 64
     assert count_macs(net, torch.zeros(1, 3, 8, 8)) == expected
 
@@ -63,3 +66,12 @@ def test_descriptor_grid_and_norm(size):
         d = model(torch.rand(2, 3, *size))
     assert d.shape == (2, 128, size[0] // 16, size[1] // 16)
     torch.testing.assert_close(d.norm(dim=1), torch.ones(2, size[0] // 16, size[1] // 16))
+
+
+def test_nearest_resize_uses_floor_of_integer_ratio():
+    grid = torch.arange(30 * 40, dtype=torch.float32).view(1, 1, 30, 40)
+    out = resize_nearest(grid, (64, 80))
+    rows = [r * 30 // 64 for r in range(64)]
+    assert out.shape == (1, 1, 64, 80)
+    assert out[0, 0, :, 0].tolist() == [grid[0, 0, r, 0].item() for r in rows]
+    torch.testing.assert_close(resize_nearest(grid, (60, 80)), F.interpolate(grid, size=(60, 80)))

@@ -9,14 +9,32 @@ from changedet_training.data.detector import gt_flow_samples
 from changedet_training.data.sim import Dataset
 
 
-def test_descriptor_training_runs_and_resumes(tiny_dataset, tmp_path):
-    run = tmp_path / "desc"
-    common = ["--data", str(tiny_dataset), "--domains", "flooring", "--run", str(run), "--checkpoint-every", "1"]
-    train_descriptor.main(common + ["--steps", "2"])
-    assert torch.load(run / "last.pt", weights_only=False)["step"] == 2
-    train_descriptor.main(common + ["--steps", "3"])
-    log = (run / "train.log").read_text()
-    assert "resumed at step 2" in log and "done at step 3" in log
+def test_descriptor_training_resumes_where_it_stopped(tiny_dataset, tmp_path):
+    def run(name, *extra):
+        train_descriptor.main(
+            [
+                "--data",
+                str(tiny_dataset),
+                "--domains",
+                "flooring",
+                "--run",
+                str(tmp_path / name),
+                "--steps",
+                "3",
+                "--checkpoint-every",
+                "1",
+                *extra,
+            ]
+        )
+        return torch.load(tmp_path / name / "last.pt", weights_only=False)
+
+    straight = run("straight")
+    interrupted = run("resumed", "--max-minutes", "0")  # stops after its first step
+    assert interrupted["step"] == 1
+    resumed = run("resumed")
+    assert resumed["step"] == 3 and "resumed at step 1" in (tmp_path / "resumed" / "train.log").read_text()
+    for key, value in straight["model"].items():
+        torch.testing.assert_close(resumed["model"][key], value, msg=key)
 
 
 def test_gt_flow_warp_reproduces_the_live_view_of_a_floor(tiny_dataset):
@@ -30,8 +48,20 @@ def test_gt_flow_warp_reproduces_the_live_view_of_a_floor(tiny_dataset):
 
 def test_detector_training_runs_resumes_and_reports_metrics(tiny_dataset, tmp_path):
     run = tmp_path / "det"
-    common = ["--data", str(tiny_dataset), "--domains", "flooring", "--warp", "gt-flow", "--run", str(run),
-              "--batch", "1", "--checkpoint-every", "1"]
+    common = [
+        "--data",
+        str(tiny_dataset),
+        "--domains",
+        "flooring",
+        "--warp",
+        "gt-flow",
+        "--run",
+        str(run),
+        "--batch",
+        "1",
+        "--checkpoint-every",
+        "1",
+    ]
     train_detector.main(common + ["--steps", "1"])
     train_detector.main(common + ["--steps", "2"])
     assert "resumed at step 1" in (run / "train.log").read_text()

@@ -34,13 +34,13 @@ def warp_with_gt_flow(live: Frame, ref: Frame, dataset: Dataset, cache: FrameCac
     ys, xs = torch.meshgrid(torch.arange(k.height) + 0.5, torch.arange(k.width) + 0.5, indexing="ij")
     flow_t = torch.from_numpy(flow)
     grid = torch.stack([(xs + flow_t[..., 0]) / k.width * 2 - 1, (ys + flow_t[..., 1]) / k.height * 2 - 1], -1)
-    warped = F.grid_sample(to_tensor(cache.rgb(ref))[None], grid[None].float(), mode="bilinear",
-                           align_corners=False)[0]
+    warped = F.grid_sample(to_tensor(cache.rgb(ref))[None], grid[None].float(), mode="bilinear", align_corners=False)[0]
     return warped * torch.from_numpy(valid)[None].float()
 
 
-def gt_flow_samples(dataset: Dataset, domains: list[str], runs: set[str] | None, size: tuple[int, int],
-                    attention_grid: tuple[int, int]) -> list[Sample]:
+def gt_flow_samples(
+    dataset: Dataset, domains: list[str], runs: set[str] | None, size: tuple[int, int], attention_grid: tuple[int, int]
+) -> list[Sample]:
     """Development samples for the live frames of ``domains`` (optionally only the named live runs),
     resized to the model's input ``size`` (height, width)."""
     cache = FrameCache()
@@ -52,15 +52,21 @@ def gt_flow_samples(dataset: Dataset, domains: list[str], runs: set[str] | None,
             live_img = to_tensor(cache.rgb(live))[None]
             warped = warp_with_gt_flow(live, ref, dataset, cache)[None]
             mask = torch.from_numpy(cache.mask(live))[None, None].float()
-            samples.append(Sample(
-                live=F.interpolate(live_img, size=size, mode="bilinear", align_corners=False)[0],
-                reference=F.interpolate(warped, size=size, mode="bilinear", align_corners=False)[0],
-                attention=torch.ones(1, *attention_grid),
-                mask=F.interpolate(mask, size=size, mode="nearest")[0, 0].long(),
-            ))
+            samples.append(
+                Sample(
+                    live=F.interpolate(live_img, size=size, mode="bilinear", align_corners=False)[0],
+                    reference=F.interpolate(warped, size=size, mode="bilinear", align_corners=False)[0],
+                    attention=torch.ones(1, *attention_grid),
+                    mask=F.interpolate(mask, size=size, mode="nearest")[0, 0].long(),
+                )
+            )
     return samples
 
 
 def collate(samples: list[Sample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    return (torch.stack([s.live for s in samples]), torch.stack([s.reference for s in samples]),
-            torch.stack([s.attention for s in samples]), torch.stack([s.mask for s in samples]))
+    return (
+        torch.stack([s.live for s in samples]),
+        torch.stack([s.reference for s in samples]),
+        torch.stack([s.attention for s in samples]),
+        torch.stack([s.mask for s in samples]),
+    )

@@ -26,7 +26,7 @@ class CellMatches:
     valid: np.ndarray  # (N,) bool
 
 
-def cell_matches(a: Frame, b: Frame, dataset: Dataset, stride: int, cache: "FrameCache") -> CellMatches:
+def cell_matches(a: Frame, b: Frame, dataset: Dataset, stride: int, cache: FrameCache) -> CellMatches:
     k = dataset.camera.intrinsics
     uv = grid_centres(k.width, k.height, stride)
     uv_b, valid = correspond(uv, cache.depth(a), a.pose, cache.depth(b), b.pose, dataset.camera)
@@ -59,7 +59,9 @@ class FrameCache:
         return self._mask[key]
 
 
-def training_pairs(dataset: Dataset, domains: list[str], ref_offsets: tuple[int, ...] = (1, 2)) -> list[tuple[Frame, Frame]]:
+def training_pairs(
+    dataset: Dataset, domains: list[str], ref_offsets: tuple[int, ...] = (1, 2)
+) -> list[tuple[Frame, Frame]]:
     """Live↔nearest-reference pairs (different lighting and sensor), plus reference frames against their
     neighbours in the same run (larger viewpoint changes, same lighting; photometric augmentation covers
     the rest)."""

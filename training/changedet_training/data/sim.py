@@ -97,7 +97,7 @@ class Dataset:
     domains: dict[str, Domain]
 
     @staticmethod
-    def load(root: str | Path) -> "Dataset":
+    def load(root: str | Path) -> Dataset:
         """Read ``manifest.json``; refuses format versions this reader does not know."""
         root = Path(root)
         manifest = json.loads((root / "manifest.json").read_text())

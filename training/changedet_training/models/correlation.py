@@ -28,7 +28,7 @@ def correlate(f1: torch.Tensor, f2: torch.Tensor, max_displacement: int, stride:
     _, _, h, w = f1.shape
     padded = F.pad(f2, (d, d, d, d))
     out = [
-        (f1 * padded[:, :, d + dy: d + dy + h, d + dx: d + dx + w]).mean(dim=1, keepdim=True)
+        (f1 * padded[:, :, d + dy : d + dy + h, d + dx : d + dx + w]).mean(dim=1, keepdim=True)
         for dy, dx in displacements(d, stride)
     ]
     return torch.cat(out, dim=1)

@@ -35,6 +35,20 @@ class SiameseConfig:
     attention_grid: tuple[int, int] = (30, 40)  # (h, w)
 
 
+def resize_nearest(x: torch.Tensor, size: torch.Size | tuple[int, int]) -> torch.Tensor:
+    """Nearest-neighbour resize with integer indices: output row r takes input row ⌊r·h/H⌋.
+
+    ``F.interpolate(mode="nearest")`` exports to an ONNX Resize that onnxruntime evaluates as
+    ⌊r / (H/h)⌋ in floating point, which picks the neighbouring cell wherever r·h/H is an integer that
+    rounding puts just below (30 → 64 rows does); with a binary attention grid that is a wrong cell,
+    not a small error. Integer gathers mean the same in every runtime, and the Rust side can match it.
+    """
+    h, w = x.shape[-2:]
+    rows = torch.arange(size[0]) * h // size[0]
+    cols = torch.arange(size[1]) * w // size[1]
+    return x.index_select(2, rows).index_select(3, cols)
+
+
 def conv_bn_relu(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, kernel, 1, kernel // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
@@ -73,7 +87,7 @@ class SiameseChangeNet(nn.Module):
         fb = self.encoder_ref(reference * (255.0 / 128.0) - 1.0)
         # fa/fb: 1/2, 1/4, 1/8, 1/16, 1/32, 1/64
         for i in (0, 2):
-            m = F.interpolate(attention, size=fa[i].shape[-2:], mode="nearest")
+            m = resize_nearest(attention, fa[i].shape[-2:])
             fa[i], fb[i] = fa[i] * m, fb[i] * m
         corr = {0: self.corr_half(fa[0], fb[0]), 2: self.corr_eighth(fa[2], fb[2])}
         x = self.decoder[0](torch.cat([fa[5], fb[5]], dim=1))
