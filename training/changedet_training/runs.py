@@ -17,6 +17,18 @@ import numpy as np
 import torch
 
 
+
+def add_training_arguments(parser, *, steps: int, lr: float, checkpoint_every: int) -> None:
+    """Adds the arguments every training script shares: run directory, budget, optimiser, seed, threads."""
+    parser.add_argument("--run", type=Path, required=True, help="run directory: checkpoints and train.log")
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--batch", type=int, default=2, help="samples (frame pairs) per step")
+    parser.add_argument("--lr", type=float, default=lr)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--checkpoint-every", type=int, default=checkpoint_every)
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+
 def seed_everything(seed: int) -> random.Random:
     random.seed(seed)
     np.random.seed(seed)

@@ -25,7 +25,7 @@ from .data.geometry import grid_centres
 from .data.patches import FrameCache, cell_matches, photometric_jitter, to_tensor, training_pairs
 from .data.sim import Dataset
 from .models.patch_descriptor import PatchDescriptor
-from .runs import load_checkpoint, save_checkpoint, seed_everything, setup_log
+from .runs import add_training_arguments, load_checkpoint, save_checkpoint, seed_everything, setup_log
 
 TEMPERATURE = 0.07
 
@@ -63,14 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--domains", default="flooring,store")
-    p.add_argument("--run", type=Path, required=True, help="run directory: checkpoints and train.log")
-    p.add_argument("--steps", type=int, default=900)
-    p.add_argument("--batch", type=int, default=2, help="frame pairs per step")
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--checkpoint-every", type=int, default=100)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+    add_training_arguments(p, steps=900, lr=1e-3, checkpoint_every=100)
     args = p.parse_args(argv)
 
     torch.set_num_threads(args.threads)

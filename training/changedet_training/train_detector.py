@@ -24,7 +24,7 @@ from tqdm import tqdm
 from .data.detector import collate, gt_flow_samples
 from .data.sim import Dataset
 from .export import DETECTORS
-from .runs import load_checkpoint, save_checkpoint, seed_everything, setup_log, write_json
+from .runs import add_training_arguments, load_checkpoint, save_checkpoint, seed_everything, setup_log, write_json
 
 DEV_LABEL = "development: GT-flow warping, attention=ones"
 
@@ -63,14 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--domains", default="flooring,store,office,hallway")
     p.add_argument("--val-run", default="live01", help="live run held out for validation in every domain")
-    p.add_argument("--run", type=Path, required=True)
-    p.add_argument("--steps", type=int, default=120)
-    p.add_argument("--batch", type=int, default=2)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--checkpoint-every", type=int, default=50)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+    add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
 
     torch.set_num_threads(args.threads)
