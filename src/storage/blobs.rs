@@ -58,15 +58,6 @@ impl BlobStore {
         self.store.delete(&ObjectPath::from(key)).await.with_context(|| format!("deleting blob {key}"))
     }
 
-    /// Whether a blob exists.
-    pub async fn exists(&self, key: &str) -> anyhow::Result<bool> {
-        match self.store.head(&ObjectPath::from(key)).await {
-            Ok(_) => Ok(true),
-            Err(object_store::Error::NotFound { .. }) => Ok(false),
-            Err(e) => Err(e.into()),
-        }
-    }
-
     /// Keys of the image blobs last written more than `age` ago.
     pub async fn older_than(&self, age: Duration) -> anyhow::Result<Vec<String>> {
         let cutoff = chrono::Utc::now() - chrono::Duration::from_std(age)?;

@@ -11,7 +11,7 @@ static POSTGRES_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("./migratio
 
 /// Which SQL engine the URL selected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Engine {
+enum Engine {
     /// Embedded SQLite (WAL mode).
     Sqlite,
     /// PostgreSQL.
@@ -22,7 +22,6 @@ pub enum Engine {
 #[derive(Clone)]
 pub struct Database {
     pub(super) pool: AnyPool,
-    engine: Engine,
 }
 
 impl Database {
@@ -60,12 +59,7 @@ impl Database {
             Engine::Postgres => &POSTGRES_MIGRATIONS,
         };
         migrator.run(&pool).await.context("applying database migrations")?;
-        Ok(Self { pool, engine })
-    }
-
-    /// The engine in use.
-    pub fn engine(&self) -> Engine {
-        self.engine
+        Ok(Self { pool })
     }
 
     /// A trivial round trip, for readiness.
