@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import random
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,18 @@ def add_training_arguments(parser, *, steps: int, lr: float, checkpoint_every: i
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=checkpoint_every)
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+
+
+def optimise(optimiser: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One gradient step on `loss`."""
+    optimiser.zero_grad()
+    loss.backward()
+    optimiser.step()
+
+
+def past_budget(started: float, max_minutes: float | None) -> bool:
+    """Whether a run that began at `started` (time.monotonic) has used its `--max-minutes`."""
+    return max_minutes is not None and time.monotonic() - started > 60 * max_minutes
 
 def seed_everything(seed: int) -> random.Random:
     random.seed(seed)

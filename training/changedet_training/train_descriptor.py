@@ -25,7 +25,15 @@ from .data.geometry import grid_centres
 from .data.patches import FrameCache, cell_matches, photometric_jitter, to_tensor, training_pairs
 from .data.sim import Dataset
 from .models.patch_descriptor import PatchDescriptor
-from .runs import add_training_arguments, load_checkpoint, save_checkpoint, seed_everything, setup_log
+from .runs import (
+    add_training_arguments,
+    optimise,
+    past_budget,
+    load_checkpoint,
+    save_checkpoint,
+    seed_everything,
+    setup_log,
+)
 
 TEMPERATURE = 0.07
 
@@ -116,15 +124,13 @@ def main(argv: list[str] | None = None) -> None:
                     nce_loss(q, kd, torch.from_numpy(m.uv_b).float(), torch.from_numpy(m.valid), centres, stride)
                 )
         loss = torch.stack(losses).mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+        optimise(optimiser, loss)
         step += 1
         bar.update(1)
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if step % 20 == 0:
             log.info("step %d loss %.4f lr %.2e", step, loss.item(), optimiser.param_groups[0]["lr"])
-        out_of_time = args.max_minutes is not None and time.monotonic() - started > 60 * args.max_minutes
+        out_of_time = past_budget(started, args.max_minutes)
         if step % args.checkpoint_every == 0 or step == args.steps or out_of_time:
             save_checkpoint(
                 ckpt,

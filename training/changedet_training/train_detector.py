@@ -24,7 +24,16 @@ from tqdm import tqdm
 from .data.detector import collate, gt_flow_samples
 from .data.sim import Dataset
 from .export import DETECTORS
-from .runs import add_training_arguments, load_checkpoint, save_checkpoint, seed_everything, setup_log, write_json
+from .runs import (
+    add_training_arguments,
+    optimise,
+    past_budget,
+    load_checkpoint,
+    save_checkpoint,
+    seed_everything,
+    setup_log,
+    write_json,
+)
 
 DEV_LABEL = "development: GT-flow warping, attention=ones"
 
@@ -100,15 +109,13 @@ def main(argv: list[str] | None = None) -> None:
     while step < args.steps:
         live, ref, att, mask = collate([train[rng.randrange(len(train))] for _ in range(args.batch)])
         loss = F.cross_entropy(model.logits(live, ref, att), mask)
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+        optimise(optimiser, loss)
         step += 1
         bar.update(1)
         bar.set_postfix(loss=f"{loss.item():.4f}")
         if step % 10 == 0:
             log.info("step %d loss %.5f", step, loss.item())
-        out_of_time = args.max_minutes is not None and time.monotonic() - started > 60 * args.max_minutes
+        out_of_time = past_budget(started, args.max_minutes)
         if step % args.checkpoint_every == 0 or step == args.steps or out_of_time:
             save_checkpoint(ckpt, model, optimiser, step, rng, info)
         if out_of_time:
