@@ -83,7 +83,12 @@ pub struct LimitsConfig {
     pub max_batch_items: usize,
     /// Largest HTTP batch body, bytes.
     pub max_batch_bytes: usize,
+    /// Most frames in one gRPC detection stream.
+    pub max_stream_frames: u64,
 }
+
+/// Most ORT sessions per model.
+pub const MAX_SESSIONS_PER_MODEL: usize = 16;
 
 /// `[inference]`.
 #[derive(Debug, Clone, Deserialize)]
@@ -91,6 +96,14 @@ pub struct LimitsConfig {
 pub struct InferenceConfig {
     /// Path of the ONNX Runtime shared library; empty means `ORT_DYLIB_PATH`.
     pub ort_dylib_path: String,
+    /// The patch-descriptor model; empty: none (detection unavailable, references stored without descriptors).
+    pub descriptor_model: String,
+    /// The change-detector model; empty: none (detection unavailable).
+    pub detector_model: String,
+    /// ORT sessions per model, created at start: how many requests run a model at once.
+    pub sessions_per_model: usize,
+    /// Threads each session uses for one run; 0: ONNX Runtime's default (one per core).
+    pub intra_threads: usize,
 }
 
 /// `[log]`.
@@ -186,12 +199,20 @@ impl Config {
             ("limits.max_image_pixels", limits.max_image_pixels),
             ("limits.max_batch_items", limits.max_batch_items as u64),
             ("limits.max_batch_bytes", limits.max_batch_bytes as u64),
+            ("limits.max_stream_frames", limits.max_stream_frames),
             ("storage.max_connections", u64::from(self.storage.max_connections)),
             ("storage.sweep_interval_s", self.storage.sweep_interval_s),
             ("server.request_timeout_s", self.server.request_timeout_s),
+            ("inference.sessions_per_model", self.inference.sessions_per_model as u64),
         ];
         if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(key_error(*key, "must be greater than 0"));
+        }
+        if self.inference.sessions_per_model > MAX_SESSIONS_PER_MODEL {
+            return Err(key_error(
+                "inference.sessions_per_model",
+                format!("must be at most {MAX_SESSIONS_PER_MODEL} (each session holds its own copy of the model)"),
+            ));
         }
         if limits.max_image_bytes > 1 << 30 {
             return Err(key_error("limits.max_image_bytes", "must be at most 1 GiB"));

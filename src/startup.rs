@@ -1,4 +1,4 @@
-//! Building and running the server: load the runtime, open storage, build the
+//! Building and running the server: load the runtime and models, open storage, build the
 //! service, bind both listeners, then serve until told to stop.
 //!
 //! Listeners are bound in [`Application::build`], before serving, so that a
@@ -16,7 +16,7 @@ use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
-use crate::inference::init_runtime;
+use crate::inference::{Models, init_runtime};
 use crate::service::Service;
 use crate::storage::Storage;
 use crate::telemetry::Metrics;
@@ -30,12 +30,18 @@ pub struct Application {
 }
 
 impl Application {
-    /// Loads ONNX Runtime, opens and migrates storage, rebuilds the pose index
-    /// and binds both listeners.
+    /// Loads ONNX Runtime and the models (each checked against its contract:
+    /// a wrong one stops the start), opens and migrates storage, rebuilds the
+    /// pose index and binds both listeners. Nothing is served before the
+    /// models are loaded, so `/readyz` and gRPC health never report a server
+    /// whose models are still loading.
     pub async fn build(config: Config) -> anyhow::Result<Self> {
         let runtime = init_runtime(&config.inference).map_err(anyhow::Error::msg)?;
+        let inference = config.inference.clone();
+        let models =
+            tokio::task::spawn_blocking(move || Models::load(&inference)).await?.map_err(anyhow::Error::msg)?;
         let storage = Storage::open(&config.storage).await?;
-        let service = Service::new(storage, config.limits.clone(), config.pairing, runtime).await?;
+        let service = Service::new(storage, config.limits.clone(), config.pairing, runtime, models).await?;
         let http = TcpListener::bind(config.server.http_addr)
             .await
             .with_context(|| format!("binding HTTP on {}", config.server.http_addr))?;
@@ -73,7 +79,7 @@ impl Application {
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
-        crate::grpc::set_serving(&health).await;
+        crate::grpc::set_serving(&health, self.service.models_loaded()).await;
         let grpc = tonic::transport::Server::builder()
             .timeout(timeout)
             .add_routes(routes)

@@ -55,13 +55,15 @@ async fn sweeper_removes_only_orphans(backend: Backend) {
     let orphan = data.blob_dir().join("images/00/00deadbeef");
     std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
     std::fs::write(&orphan, b"left over").unwrap();
-    assert_eq!(files_below(&data.blob_dir()).len(), 7);
+    let count = |kind: &str| files_below(&data.blob_dir().join(kind)).len();
+    // Six distinct images (one shared) and the orphan; one descriptor blob per distinct image.
+    assert_eq!((count("images"), count("descriptors")), (7, 6));
 
     // Young blobs are protected by the grace period.
     assert_eq!(server.service.storage().sweep_orphans(std::time::Duration::from_secs(3600)).await.unwrap(), 0);
     server.client.delete(server.url("/v1/sites/hall/runs/drop")).send().await.unwrap();
-    assert_eq!(server.sweep_now().await, 4);
-    assert_eq!(files_below(&data.blob_dir()).len(), 3);
+    assert_eq!(server.sweep_now().await, 7);
+    assert_eq!((count("images"), count("descriptors")), (3, 3));
     let (_, page) = server.get_json("/v1/sites/hall/references").await;
     for reference in page["references"].as_array().unwrap() {
         let id = reference["id"].as_str().unwrap();

@@ -1,13 +1,15 @@
-//! Domain types of the reference map: sites, runs, references and poses.
+//! Domain types: sites, runs, references, poses and detections.
 //!
 //! Plain data with its validation rules and nothing else: no I/O, no async, no
 //! transport or database types, so that the HTTP and gRPC adapters, storage and
 //! the pose index all speak the same language and validate input the same way.
 
+mod detection;
 mod ids;
 mod pose;
 mod reference;
 
+pub use detection::{Detection, ModelVersion, PairedFrame, StageSwitches, StageTiming};
 pub use ids::{RunId, SiteId};
 pub use pose::{MAX_COORDINATE_M, Pose, angle_difference, normalize_yaw};
 pub use reference::{ImageFormat, NewReference, Reference, ReferenceId, Run, Site};

@@ -95,6 +95,8 @@ pub struct Reference {
     pub format: ImageFormat,
     /// Content address of the image blob.
     pub blob_key: String,
+    /// Content address of its patch descriptors (`None` when no descriptor model was configured).
+    pub descriptor_key: Option<String>,
 }
 
 /// What a client supplies to register a reference (the image travels apart).

@@ -3,7 +3,7 @@
 use super::pb;
 use crate::domain::{Reference, Run, Site};
 use crate::error::Error;
-use crate::service::{ItemOutcome, PairedReference, RegisterInput};
+use crate::service::{ItemOutcome, PairedReference, PairingOverrides, RegisterInput};
 
 impl From<Error> for tonic::Status {
     fn from(e: Error) -> Self {
@@ -70,9 +70,21 @@ pub fn paired(p: PairedReference) -> pb::PairedReference {
 pub fn item_result(o: ItemOutcome) -> pb::ItemResult {
     let outcome = match o.result {
         Ok(r) => pb::item_result::Outcome::Reference(reference(r)),
-        Err(e) => {
-            pb::item_result::Outcome::Error(pb::ItemError { code: e.code().to_owned(), message: e.public_message() })
-        }
+        Err(e) => pb::item_result::Outcome::Error(item_error(&e)),
     };
     pb::ItemResult { position: o.position, outcome: Some(outcome) }
+}
+
+pub fn pairing_overrides(options: Option<pb::PairingOptions>) -> PairingOverrides {
+    let o = options.unwrap_or_default();
+    PairingOverrides {
+        max_yaw_deg: o.max_yaw_deg,
+        max_distance_m: o.max_distance_m,
+        max_yaw_gate_deg: o.max_yaw_gate_deg,
+        sequence_half_length: o.sequence_half_length,
+    }
+}
+
+pub fn item_error(e: &Error) -> pb::ItemError {
+    pb::ItemError { code: e.code().to_owned(), message: e.public_message() }
 }

@@ -1,8 +1,9 @@
-//! The gRPC adapter (tonic): the `changedet.v1.ReferenceMap` service over the
+//! The gRPC adapter (tonic): `changedet.v1.ReferenceMap` and `changedet.v1.ChangeDetection` over the
 //! same use cases as HTTP, plus `grpc.health.v1` and reflection (v1 and
 //! v1alpha, so `grpcurl` works without the proto files).
 
 mod convert;
+mod detection;
 mod reference_map;
 
 use tonic::service::Routes;
@@ -18,6 +19,7 @@ pub mod pb {
     pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("changedet_descriptor");
 }
 
+pub use detection::ChangeDetectionApi;
 pub use reference_map::ReferenceMapApi;
 
 /// Room for the other fields of a registration message around its image.
@@ -27,7 +29,10 @@ const MESSAGE_OVERHEAD: usize = 64 * 1024;
 /// readiness changes.
 pub async fn routes(service: Service) -> anyhow::Result<(Routes, tonic_health::server::HealthReporter)> {
     let limit = service.limits().max_image_bytes + MESSAGE_OVERHEAD;
-    let api = pb::reference_map_server::ReferenceMapServer::new(ReferenceMapApi::new(service))
+    let api = pb::reference_map_server::ReferenceMapServer::new(ReferenceMapApi::new(service.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let detection = pb::change_detection_server::ChangeDetectionServer::new(ChangeDetectionApi::new(service.clone()))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
     let (reporter, health) = tonic_health::server::health_reporter();
@@ -39,12 +44,25 @@ pub async fn routes(service: Service) -> anyhow::Result<(Routes, tonic_health::s
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let routes = Routes::new(api).add_service(health).add_service(reflection_v1).add_service(reflection_v1alpha);
+    let routes = Routes::new(api)
+        .add_service(detection)
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha);
     Ok((routes, reporter))
 }
 
-/// Marks the reference map service (and the server as a whole) serving.
-pub async fn set_serving(reporter: &tonic_health::server::HealthReporter) {
+/// Reports health: the reference map serves once the server runs; detection
+/// (and the server as a whole, "") only when both models are loaded.
+pub async fn set_serving(reporter: &tonic_health::server::HealthReporter, models_loaded: bool) {
+    use tonic_health::ServingStatus::{NotServing, Serving};
     reporter.set_serving::<pb::reference_map_server::ReferenceMapServer<ReferenceMapApi>>().await;
-    reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    let detection = if models_loaded { Serving } else { NotServing };
+    reporter
+        .set_service_status(
+            <pb::change_detection_server::ChangeDetectionServer<ChangeDetectionApi> as tonic::server::NamedService>::NAME,
+            detection,
+        )
+        .await;
+    reporter.set_service_status("", detection).await;
 }

@@ -7,7 +7,7 @@ use super::convert;
 use super::pb;
 use super::pb::reference_map_server::ReferenceMap;
 use crate::error::Error;
-use crate::service::{Batch, Caller, PairingOverrides, Service};
+use crate::service::{Batch, Caller, Service};
 
 /// The gRPC face of the reference map.
 pub struct ReferenceMapApi {
@@ -146,13 +146,7 @@ impl ReferenceMap for ReferenceMapApi {
 
     async fn pair(&self, request: Request<pb::PairRequest>) -> Reply<pb::PairResponse> {
         let m = request.into_inner();
-        let options = m.options.unwrap_or_default();
-        let overrides = PairingOverrides {
-            max_yaw_deg: options.max_yaw_deg,
-            max_distance_m: options.max_distance_m,
-            max_yaw_gate_deg: options.max_yaw_gate_deg,
-            sequence_half_length: options.sequence_half_length,
-        };
+        let overrides = convert::pairing_overrides(m.options);
         let outcome = self.service.pair(&Caller::anonymous(), &m.site_id, convert::pose(m.pose), &overrides).await?;
         Ok(Response::new(pb::PairResponse {
             matched: Some(convert::paired(outcome.matched)),

@@ -9,11 +9,12 @@ use serde::Deserialize;
 use utoipa::IntoParams;
 
 use super::AppState;
+use super::detection_dto::{ChangeDto, DetectionDto};
 use super::dto::*;
 use super::error::{ApiJson, ApiMultipart, ErrorBody};
-use super::multipart::{read_items, read_single};
-use crate::error::Result;
-use crate::service::{Batch, Caller};
+use super::multipart::{read_detection, read_items, read_single};
+use crate::error::{Error, Result};
+use crate::service::{Batch, Caller, ChangeImage};
 
 /// Create a site.
 #[utoipa::path(post, path = "/v1/sites", request_body = CreateSiteDto, tag = "sites",
@@ -181,4 +182,60 @@ pub async fn pair(
 ) -> Result<Json<PairResponseDto>> {
     let outcome = app.service.pair(&Caller::anonymous(), &site_id, Some(body.pose.tuple()), &body.options).await?;
     Ok(Json(outcome.into()))
+}
+
+/// Detect changes in a live frame: multipart with a JSON `metadata` part
+/// (`pose`, `captured_at`, `options`) and an `image` part (PNG or JPEG).
+/// The result is stored; its id is the change id.
+#[utoipa::path(post, path = "/v1/sites/{site_id}/detect", tag = "detection",
+    request_body(content_type = "multipart/form-data", description = "parts `metadata` (JSON) then `image`"),
+    responses((status = 201, body = DetectionDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody),
+        (status = 503, body = ErrorBody)))]
+pub async fn detect(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    ApiMultipart(form): ApiMultipart,
+) -> Result<(StatusCode, Json<DetectionDto>)> {
+    let limits = app.service.limits();
+    let input = read_detection(form, limits.max_image_bytes, super::single_body_limit(limits)).await?;
+    let outcome = app.service.detect(&Caller::anonymous(), &site_id, input).await?;
+    Ok((StatusCode::CREATED, Json(outcome.into())))
+}
+
+/// Get a stored change.
+#[utoipa::path(get, path = "/v1/sites/{site_id}/changes/{change_id}", tag = "changes",
+    responses((status = 200, body = ChangeDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn get_change(
+    State(app): State<AppState>,
+    Path((site_id, change_id)): Path<(String, String)>,
+) -> Result<Json<ChangeDto>> {
+    Ok(Json(app.service.get_change(&Caller::anonymous(), &site_id, &change_id).await?.into()))
+}
+
+/// An image of a stored change: `mask.png`, `probability.png`, `overlay.png` or `live` (as sent).
+#[utoipa::path(get, path = "/v1/sites/{site_id}/changes/{change_id}/{image}", tag = "changes",
+    params(("image" = String, Path, description = "mask.png, probability.png, overlay.png or live")),
+    responses((status = 200, content_type = "image/png", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+pub async fn change_image(
+    State(app): State<AppState>,
+    Path((site_id, change_id, image)): Path<(String, String, String)>,
+) -> Result<Response> {
+    let which = match image.as_str() {
+        "mask.png" => ChangeImage::Mask,
+        "probability.png" => ChangeImage::Probability,
+        "overlay.png" => ChangeImage::Overlay,
+        "live" => ChangeImage::Live,
+        other => {
+            return Err(Error::NotFound(format!(
+                "image {other:?} of a change (mask.png, probability.png, overlay.png, live)"
+            )));
+        }
+    };
+    let bytes = app.service.change_image(&Caller::anonymous(), &site_id, &change_id, which).await?;
+    let content_type = match image::guess_format(&bytes) {
+        Ok(image::ImageFormat::Jpeg) => "image/jpeg",
+        _ => "image/png",
+    };
+    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }

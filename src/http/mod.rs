@@ -1,6 +1,7 @@
 //! The HTTP adapter (axum): routes onto the service's use cases, body limits,
 //! metrics, the request time limit and the OpenAPI document.
 
+mod detection_dto;
 mod dto;
 mod error;
 mod handlers;
@@ -45,7 +46,10 @@ pub struct AppState {
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "changedet", description = "Small object change detection for indoor robots: reference map API"),
+    info(
+        title = "changedet",
+        description = "Small object change detection for indoor robots: reference map, detection and changes"
+    ),
     paths(
         handlers::create_site,
         handlers::list_sites,
@@ -59,6 +63,9 @@ pub struct AppState {
         handlers::list_runs,
         handlers::delete_run,
         handlers::pair,
+        handlers::detect,
+        handlers::get_change,
+        handlers::change_image,
         ops::healthz,
         ops::readyz,
         ops::metrics,
@@ -72,6 +79,7 @@ pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration
     let state = AppState { service, metrics: metrics.clone() };
     let references = Router::new()
         .route("/v1/sites/{site_id}/references", post(handlers::register_reference).get(handlers::list_references))
+        .route("/v1/sites/{site_id}/detect", post(handlers::detect))
         .layer(DefaultBodyLimit::max(single_body_limit(&limits)))
         .route(
             "/v1/sites/{site_id}/references/batch",
@@ -86,6 +94,8 @@ pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration
         .route("/v1/sites/{site_id}/runs", get(handlers::list_runs))
         .route("/v1/sites/{site_id}/runs/{run_id}", delete(handlers::delete_run))
         .route("/v1/sites/{site_id}/pair", post(handlers::pair))
+        .route("/v1/sites/{site_id}/changes/{change_id}", get(handlers::get_change))
+        .route("/v1/sites/{site_id}/changes/{change_id}/{image}", get(handlers::change_image))
         .layer(DefaultBodyLimit::max(JSON_BODY_LIMIT));
     let timeout = ServiceBuilder::new()
         .layer(HandleErrorLayer::new(move |e: BoxError| async move {

@@ -1,14 +1,16 @@
 //! Reading registration forms: a JSON `metadata` part and an `image` part,
-//! once for a single registration, repeated (in that order) for a batch.
+//! once for a single registration, repeated (in that order) for a batch; and
+//! detection forms (a detection `metadata` part and the live `image`).
 
 use axum::extract::Multipart;
 use axum::extract::multipart::Field;
 use bytes::{Bytes, BytesMut};
 
+use super::detection_dto::DetectMetadataDto;
 use super::dto::RegisterMetadataDto;
 use super::error::multipart_error;
 use crate::error::{Error, Result};
-use crate::service::RegisterInput;
+use crate::service::{DetectInput, RegisterInput};
 
 /// Reads one part's bytes, refusing it as soon as it passes `limit`.
 async fn read_part(mut field: Field<'_>, what: &str, limit: usize, body_limit: usize) -> Result<Bytes> {
@@ -95,6 +97,50 @@ where
         return Err(Error::MalformedRequest("missing parts `metadata` and `image`".into()));
     }
     Ok(items)
+}
+
+/// Reads a detection form: one `metadata` part (detection JSON), then one `image` part.
+pub async fn read_detection(mut form: Multipart, image_limit: usize, body_limit: usize) -> Result<DetectInput> {
+    let mut metadata: Option<DetectMetadataDto> = None;
+    let mut image: Option<Bytes> = None;
+    while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, body_limit))? {
+        let name = field.name().unwrap_or_default().to_owned();
+        match (name.as_str(), &metadata, &image) {
+            ("metadata", None, None) => {
+                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await?;
+                let mut json = serde_json::Deserializer::from_slice(&bytes);
+                metadata = Some(serde_path_to_error::deserialize(&mut json).map_err(|e| {
+                    Error::MalformedRequest(format!(
+                        "part `metadata` is not valid detection JSON: at `{}`: {}",
+                        e.path(),
+                        e.inner()
+                    ))
+                })?);
+            }
+            ("image", Some(_), None) => image = Some(read_part(field, "image", image_limit, body_limit).await?),
+            ("image", None, _) => {
+                return Err(Error::MalformedRequest("missing part `metadata` before part `image`".into()));
+            }
+            ("metadata" | "image", _, _) => {
+                return Err(Error::MalformedRequest(
+                    "a detection takes one `metadata` part and one `image` part".into(),
+                ));
+            }
+            (other, _, _) => {
+                return Err(Error::MalformedRequest(format!(
+                    "unexpected part `{other}`; expected `metadata` and `image`"
+                )));
+            }
+        }
+    }
+    let metadata = metadata.ok_or_else(|| Error::MalformedRequest("missing parts `metadata` and `image`".into()))?;
+    let image = image.ok_or_else(|| Error::MalformedRequest("missing part `image` after `metadata`".into()))?;
+    Ok(DetectInput {
+        pose: Some(metadata.pose.tuple()),
+        captured_at: metadata.captured_at,
+        image,
+        options: metadata.options,
+    })
 }
 
 /// Reads exactly one (metadata, image) pair.

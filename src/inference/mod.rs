@@ -1,10 +1,18 @@
-//! ONNX Runtime, loaded dynamically from the shared library of the
-//! `onnxruntime` wheel (ort's `load-dynamic`), one environment per process.
+//! ONNX Runtime and the models it runs (DESIGN §3).
 //!
-//! The library path comes from `inference.ort_dylib_path` or `ORT_DYLIB_PATH`;
-//! a missing or wrong library fails the start with a message that says how to
-//! get it, instead of a panic on the first inference.
+//! The runtime is loaded dynamically from the shared library of the
+//! `onnxruntime` wheel (ort's `load-dynamic`), one environment per process;
+//! the library path comes from `inference.ort_dylib_path` or `ORT_DYLIB_PATH`,
+//! and a missing or wrong library fails the start with a message that says how
+//! to get it, instead of a panic on the first inference. Each configured model
+//! is checked against its contract at load and served from a fixed pool of
+//! sessions.
 
+mod contract;
+mod models;
+mod pool;
 mod runtime;
 
+pub use contract::{CONTRACT_VERSION, DEFAULT_THRESHOLD, ModelKind};
+pub use models::{ChangeDetector, ModelInfo, Models, PatchDescriptor};
 pub use runtime::{RuntimeInfo, init_runtime};

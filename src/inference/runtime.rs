@@ -41,6 +41,11 @@ fn library_path(config: &InferenceConfig) -> Result<PathBuf, String> {
     Ok(path)
 }
 
+/// The process-wide environment, once [`init_runtime`] has succeeded.
+pub(super) fn environment() -> Option<&'static ort::environment::Environment> {
+    RUNTIME.get().and_then(|loaded| loaded.as_ref().ok()).map(|(env, _)| env)
+}
+
 /// Loads the library and creates the environment (once per process).
 pub fn init_runtime(config: &InferenceConfig) -> Result<RuntimeInfo, String> {
     let path = library_path(config)?;
@@ -61,10 +66,12 @@ pub fn init_runtime(config: &InferenceConfig) -> Result<RuntimeInfo, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
 
     #[test]
     fn a_missing_library_is_refused_with_instructions() {
-        let config = InferenceConfig { ort_dylib_path: "/nonexistent/libonnxruntime.so".into() };
+        let config =
+            InferenceConfig { ort_dylib_path: "/nonexistent/libonnxruntime.so".into(), ..Config::defaults().inference };
         let err = library_path(&config).unwrap_err();
         assert!(err.contains("/nonexistent/libonnxruntime.so") && err.contains("make deps"), "{err}");
     }

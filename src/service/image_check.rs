@@ -1,7 +1,8 @@
 //! Checking image bytes before anything is stored: format from the magic
 //! bytes, dimensions from the header (so a decompression bomb is refused before
 //! any large allocation), then a full decode under allocation limits (so
-//! truncated or corrupt data is refused too).
+//! truncated or corrupt data is refused too). The decoded pixels are what
+//! the models then see.
 
 use std::io::Cursor;
 
@@ -10,6 +11,7 @@ use image::{ImageFormat as Codec, ImageReader, Limits};
 use crate::config::LimitsConfig;
 use crate::domain::ImageFormat;
 use crate::error::{Error, Result};
+use crate::vision::RgbImage;
 
 /// What the check learnt about a valid image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,8 +24,8 @@ pub struct CheckedImage {
     pub height: u32,
 }
 
-/// Validates encoded image bytes against the limits.
-pub fn check_image(bytes: &[u8], limits: &LimitsConfig) -> Result<CheckedImage> {
+/// Validates encoded image bytes against the limits and decodes them to RGB in `[0, 1]`.
+pub fn decode_image(bytes: &[u8], limits: &LimitsConfig) -> Result<(CheckedImage, RgbImage)> {
     if bytes.is_empty() {
         return Err(Error::BadImage("the image is empty".into()));
     }
@@ -59,8 +61,9 @@ pub fn check_image(bytes: &[u8], limits: &LimitsConfig) -> Result<CheckedImage> 
     // 16-bit RGBA is the widest layout either decoder produces.
     decode_limits.max_alloc = Some(u64::from(width) * u64::from(height) * 8 + (1 << 20));
     reader.limits(decode_limits);
-    reader.decode().map_err(|e| Error::BadImage(e.to_string()))?;
-    Ok(CheckedImage { format, width, height })
+    let decoded = reader.decode().map_err(|e| Error::BadImage(e.to_string()))?.into_rgb8();
+    let rgb = RgbImage::from_rgb8(width as usize, height as usize, decoded.as_raw()).map_err(Error::internal)?;
+    Ok((CheckedImage { format, width, height }, rgb))
 }
 
 #[cfg(test)]
@@ -76,23 +79,24 @@ mod tests {
 
     #[test]
     fn accepts_a_small_png() {
-        let checked = check_image(&png(64, 48), &Config::defaults().limits).unwrap();
+        let (checked, rgb) = decode_image(&png(64, 48), &Config::defaults().limits).unwrap();
+        assert_eq!((rgb.width(), rgb.height()), (64, 48));
         assert_eq!((checked.format, checked.width, checked.height), (ImageFormat::Png, 64, 48));
     }
 
     #[test]
     fn refuses_garbage_truncated_and_other_formats() {
         let limits = Config::defaults().limits;
-        assert!(matches!(check_image(b"hello", &limits), Err(Error::BadImage(_))));
+        assert!(matches!(decode_image(b"hello", &limits), Err(Error::BadImage(_))));
         let png = png(64, 48);
-        assert!(matches!(check_image(&png[..png.len() - 20], &limits), Err(Error::BadImage(_))));
-        assert!(matches!(check_image(b"GIF89a\x01\x00\x01\x00", &limits), Err(Error::UnsupportedImageFormat(_))));
+        assert!(matches!(decode_image(&png[..png.len() - 20], &limits), Err(Error::BadImage(_))));
+        assert!(matches!(decode_image(b"GIF89a\x01\x00\x01\x00", &limits), Err(Error::UnsupportedImageFormat(_))));
     }
 
     #[test]
     fn refuses_bytes_over_the_limit() {
         let mut limits = Config::defaults().limits;
         limits.max_image_bytes = 10;
-        assert!(matches!(check_image(&png(4, 4), &limits), Err(Error::PayloadTooLarge { .. })));
+        assert!(matches!(decode_image(&png(4, 4), &limits), Err(Error::PayloadTooLarge { .. })));
     }
 }

@@ -6,8 +6,12 @@
 //! handler.
 
 mod batch;
+mod changes;
+mod detect;
 mod image_check;
 mod pairing;
+mod pipeline;
+mod png;
 mod references;
 mod site_indexes;
 mod sites;
@@ -17,14 +21,16 @@ use std::sync::Arc;
 use tokio::sync::Semaphore;
 
 pub use batch::{Batch, ItemOutcome};
-pub use image_check::{CheckedImage, check_image};
+pub use changes::ChangeImage;
+pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
+pub use image_check::{CheckedImage, decode_image};
 pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};
 pub use references::{NearbyReference, RegisterInput};
 
 use crate::config::{LimitsConfig, StorageConfig};
 use crate::error::{Error, Result};
 use crate::index::PairingParams;
-use crate::inference::RuntimeInfo;
+use crate::inference::{ModelInfo, Models, RuntimeInfo};
 use crate::storage::Storage;
 use site_indexes::SiteIndexes;
 
@@ -54,9 +60,10 @@ struct Inner {
     indexes: SiteIndexes,
     limits: LimitsConfig,
     pairing: PairingParams,
-    /// Bounds CPU-heavy work (image decoding) to one task per core.
+    /// Bounds CPU-heavy work (decoding, vision, inference) to one task per core.
     cpu: Semaphore,
     runtime: RuntimeInfo,
+    models: Arc<Models>,
 }
 
 /// What `/readyz` reports.
@@ -68,6 +75,8 @@ pub struct Readiness {
     pub database: String,
     /// The ONNX Runtime environment.
     pub onnxruntime: RuntimeInfo,
+    /// The models loaded and checked at start.
+    pub models: Vec<ModelInfo>,
 }
 
 impl Service {
@@ -77,10 +86,13 @@ impl Service {
         limits: LimitsConfig,
         pairing: PairingParams,
         runtime: RuntimeInfo,
+        models: Models,
     ) -> anyhow::Result<Self> {
         let indexes = SiteIndexes::load(&storage.db).await?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, cpu: Semaphore::new(cores), runtime }) })
+        let cpu = Semaphore::new(cores);
+        let models = Arc::new(models);
+        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, cpu, runtime, models }) })
     }
 
     /// The configured input limits.
@@ -93,16 +105,22 @@ impl Service {
         &self.inner.storage
     }
 
-    /// Checks the dependencies.
+    /// Whether both models of the detection pipeline are loaded.
+    pub fn models_loaded(&self) -> bool {
+        self.inner.models.descriptor.is_some() && self.inner.models.detector.is_some()
+    }
+
+    /// Checks the dependencies: ready means the database answers and both models are loaded.
     pub async fn readiness(&self) -> Readiness {
         let database = match self.inner.storage.db.ping().await {
             Ok(()) => "ok".to_owned(),
             Err(e) => format!("unavailable: {e}"),
         };
         Readiness {
-            ready: database == "ok" && self.inner.runtime.loaded,
+            ready: database == "ok" && self.inner.runtime.loaded && self.models_loaded(),
             database,
             onnxruntime: self.inner.runtime.clone(),
+            models: self.inner.models.infos(),
         }
     }
 

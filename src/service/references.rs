@@ -4,7 +4,7 @@ use bytes::Bytes;
 use chrono::{DateTime, Utc};
 use uuid::Uuid;
 
-use super::{Caller, Service, check_image};
+use super::{Caller, Service, decode_image};
 use crate::domain::{Invalid, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
 
@@ -75,8 +75,9 @@ fn parse_reference_id(id: &str) -> Result<Uuid> {
 }
 
 impl Service {
-    /// Validates and stores one reference: image checked, blob written, then
-    /// the row committed and the index updated.
+    /// Validates and stores one reference: image checked and decoded, its
+    /// patch descriptors computed (when a descriptor model is loaded), both
+    /// blobs written, then the row committed and the index updated.
     pub async fn register_reference(&self, caller: &Caller, site: &str, input: RegisterInput) -> Result<Reference> {
         let site = SiteId::parse(site)?;
         let index = self.inner.indexes.get(&site)?;
@@ -85,8 +86,20 @@ impl Service {
         let captured_at = parse_time("captured_at", &input.captured_at)?;
         let limits = self.inner.limits.clone();
         let image = input.image.clone();
-        let checked = self.run_cpu(move || check_image(&image, &limits)).await?;
-        let blob_key = self.inner.storage.blobs.put_image(input.image).await.map_err(Error::Internal)?;
+        let models = self.inner.models.clone();
+        let (checked, descriptors) = self
+            .run_cpu(move || {
+                let (checked, rgb) = decode_image(&image, &limits)?;
+                let descriptors = models.descriptor.as_ref().map(|d| d.describe(&rgb)).transpose();
+                Ok((checked, descriptors.map_err(|e| Error::internal(anyhow::anyhow!(e)))?))
+            })
+            .await?;
+        let blobs = &self.inner.storage.blobs;
+        let blob_key = blobs.put_image(input.image).await.map_err(Error::Internal)?;
+        let descriptor_key = match descriptors {
+            Some(grid) => Some(blobs.put_descriptors(grid.encode().into()).await.map_err(Error::Internal)?),
+            None => None,
+        };
         let reference = Reference {
             id: Uuid::new_v4(),
             site,
@@ -98,6 +111,7 @@ impl Service {
             height: checked.height,
             format: checked.format,
             blob_key,
+            descriptor_key,
         };
         let _gate = index.writer.lock().await;
         self.inner.storage.db.insert_reference(&reference).await?;

@@ -14,6 +14,7 @@ use object_store::{ObjectStore, PutPayload};
 use sha2::{Digest, Sha256};
 
 const IMAGE_PREFIX: &str = "images";
+const DESCRIPTOR_PREFIX: &str = "descriptors";
 
 /// A content-addressed store of image bytes.
 #[derive(Clone)]
@@ -30,16 +31,23 @@ impl BlobStore {
         Ok(Self { store: Arc::new(store) })
     }
 
-    /// The key that `bytes` are stored under: `images/<2 hex>/<sha256 hex>`.
+    /// The key that image bytes are stored under: `images/<2 hex>/<sha256 hex>`.
     pub fn image_key(bytes: &[u8]) -> String {
-        let digest = hex::encode(Sha256::digest(bytes));
-        format!("{IMAGE_PREFIX}/{}/{digest}", &digest[..2])
+        content_key(IMAGE_PREFIX, bytes)
     }
 
-    /// Stores image bytes under their content address (atomically: the local
-    /// store writes a temporary file and renames it) and returns the key.
+    /// Stores image bytes (PNG or JPEG) under their content address and returns the key.
     pub async fn put_image(&self, bytes: Bytes) -> anyhow::Result<String> {
-        let key = Self::image_key(&bytes);
+        self.put(content_key(IMAGE_PREFIX, &bytes), bytes).await
+    }
+
+    /// Stores an encoded descriptor grid under `descriptors/<2 hex>/<sha256 hex>` and returns the key.
+    pub async fn put_descriptors(&self, bytes: Bytes) -> anyhow::Result<String> {
+        self.put(content_key(DESCRIPTOR_PREFIX, &bytes), bytes).await
+    }
+
+    /// Writes atomically (the local store writes a temporary file and renames it).
+    async fn put(&self, key: String, bytes: Bytes) -> anyhow::Result<String> {
         self.store
             .put(&ObjectPath::from(key.as_str()), PutPayload::from(bytes))
             .await
@@ -58,15 +66,21 @@ impl BlobStore {
         self.store.delete(&ObjectPath::from(key)).await.with_context(|| format!("deleting blob {key}"))
     }
 
-    /// Keys of the image blobs last written more than `age` ago.
+    /// Keys of the blobs last written more than `age` ago.
     pub async fn older_than(&self, age: Duration) -> anyhow::Result<Vec<String>> {
         let cutoff = chrono::Utc::now() - chrono::Duration::from_std(age)?;
-        let prefix = ObjectPath::from(IMAGE_PREFIX);
-        let objects: Vec<_> = self.store.list(Some(&prefix)).try_collect().await?;
-        Ok(objects
-            .into_iter()
-            .filter(|meta| meta.last_modified < cutoff)
-            .map(|meta| meta.location.to_string())
-            .collect())
+        let mut keys = Vec::new();
+        for prefix in [IMAGE_PREFIX, DESCRIPTOR_PREFIX] {
+            let objects: Vec<_> = self.store.list(Some(&ObjectPath::from(prefix))).try_collect().await?;
+            keys.extend(
+                objects.into_iter().filter(|meta| meta.last_modified < cutoff).map(|meta| meta.location.to_string()),
+            );
+        }
+        Ok(keys)
     }
+}
+
+fn content_key(prefix: &str, bytes: &[u8]) -> String {
+    let digest = hex::encode(Sha256::digest(bytes));
+    format!("{prefix}/{}/{digest}", &digest[..2])
 }

@@ -8,6 +8,7 @@
 
 mod blobs;
 mod database;
+mod detections;
 mod references;
 mod sites;
 

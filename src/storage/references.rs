@@ -9,7 +9,8 @@ use super::sites::{column_u64, from_micros, to_micros};
 use crate::domain::{ImageFormat, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
 
-const COLUMNS: &str = "id, site_id, run_id, frame_index, x, y, yaw, captured_at_us, width, height, format, blob_key";
+const COLUMNS: &str =
+    "id, site_id, run_id, frame_index, x, y, yaw, captured_at_us, width, height, format, blob_key, descriptor_key";
 
 /// One page of references in (run, index) order.
 #[derive(Debug, Clone)]
@@ -42,6 +43,7 @@ fn reference_from_row(row: &AnyRow) -> Result<Reference> {
         height: dimension("height")?,
         format: ImageFormat::from_name(&format).ok_or_else(|| corrupt("format", &format))?,
         blob_key: row.try_get("blob_key")?,
+        descriptor_key: row.try_get("descriptor_key")?,
     })
 }
 
@@ -62,7 +64,7 @@ impl Database {
             .execute(&mut *tx)
             .await?;
         let inserted = sqlx::query(&format!(
-            "INSERT INTO reference_images ({COLUMNS}, created_at_us) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
+            "INSERT INTO reference_images ({COLUMNS}, created_at_us) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)"
         ))
         .bind(reference.id.to_string())
         .bind(reference.site.as_str())
@@ -76,6 +78,7 @@ impl Database {
         .bind(i64::from(reference.height))
         .bind(reference.format.as_str())
         .bind(&reference.blob_key)
+        .bind(reference.descriptor_key.as_deref())
         .bind(now)
         .execute(&mut *tx)
         .await;
@@ -225,12 +228,16 @@ impl Database {
         Ok(deleted)
     }
 
-    /// Whether any reference points at the blob.
+    /// Whether any reference or detection points at the blob.
     pub async fn blob_is_referenced(&self, key: &str) -> Result<bool> {
-        let row = sqlx::query("SELECT 1 AS one FROM reference_images WHERE blob_key = $1 LIMIT 1")
-            .bind(key)
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = sqlx::query(
+            "SELECT 1 AS one FROM reference_images WHERE blob_key = $1 OR descriptor_key = $1 \
+             UNION ALL SELECT 1 AS one FROM detections WHERE live_key = $1 OR mask_key = $1 OR probability_key = $1 \
+             LIMIT 1",
+        )
+        .bind(key)
+        .fetch_optional(&self.pool)
+        .await?;
         Ok(row.is_some())
     }
 }

@@ -1,0 +1,268 @@
+//! Loading the configured models into session pools, and running them on
+//! `vision` images.
+//!
+//! Loading checks each file against its contract ([`super::contract`]) before
+//! anything is served: a wrong file stops the start with a message naming the
+//! configuration key, the file and every mismatch. An empty path leaves that
+//! model out; detection then answers 503 / UNAVAILABLE.
+
+use std::path::Path;
+
+use ort::session::Session;
+use ort::value::Tensor;
+use sha2::{Digest, Sha256};
+
+use super::contract::{DescriptorContract, DetectorContract, ModelKind, check_descriptor, check_detector, metadata};
+use super::pool::SessionPool;
+use super::runtime::environment;
+use crate::config::InferenceConfig;
+use crate::vision::attention::Polarity;
+use crate::vision::resize::resize_bilinear;
+use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
+
+/// What a loaded model is, for `/readyz`, logs and detection results.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, utoipa::ToSchema, PartialEq)]
+pub struct ModelInfo {
+    /// `changedet.kind`.
+    pub kind: String,
+    /// File it was loaded from.
+    pub path: String,
+    /// SHA-256 of the file, hex: the model's identity.
+    pub sha256: String,
+    /// `changedet.arch`, for change detectors.
+    pub arch: Option<String>,
+    /// `changedet.training`, as the file carries it.
+    pub training: Option<String>,
+    /// Sessions in the pool.
+    pub sessions: usize,
+}
+
+/// A checked model and its sessions.
+struct Loaded {
+    info: ModelInfo,
+    pool: SessionPool,
+}
+
+fn create_session(bytes: &[u8], intra_threads: usize) -> Result<Session, String> {
+    let env = environment().ok_or("the ONNX Runtime environment is not initialised")?;
+    let mut builder = Session::builder(env).map_err(|e| e.to_string())?;
+    if intra_threads > 0 {
+        builder = builder.with_intra_threads(intra_threads).map_err(|e| e.to_string())?;
+    }
+    builder.commit_from_memory(bytes).map_err(|e| e.to_string())
+}
+
+fn load<C>(
+    key: &str,
+    path: &str,
+    kind: ModelKind,
+    check: fn(&Session) -> Result<C, Vec<String>>,
+    config: &InferenceConfig,
+) -> Result<(Loaded, C), String> {
+    let refuse = |why: String| format!("{key} = {path:?}: {why}");
+    let bytes = std::fs::read(Path::new(path)).map_err(|e| refuse(format!("cannot read the model file ({e})")))?;
+    let first = create_session(&bytes, config.intra_threads)
+        .map_err(|e| refuse(format!("ONNX Runtime cannot load it as a model ({e})")))?;
+    let contract = check(&first).map_err(|problems| {
+        refuse(format!("not a {} model of contract version 1: {}", kind.as_str(), problems.join("; ")))
+    })?;
+    let meta = metadata(&first).map_err(refuse)?;
+    let mut sessions = vec![first];
+    for _ in 1..config.sessions_per_model {
+        sessions.push(create_session(&bytes, config.intra_threads).map_err(refuse)?);
+    }
+    let info = ModelInfo {
+        kind: kind.as_str().to_owned(),
+        path: path.to_owned(),
+        sha256: hex::encode(Sha256::digest(&bytes)),
+        arch: meta.get("changedet.arch").cloned(),
+        training: meta.get("changedet.training").cloned(),
+        sessions: sessions.len(),
+    };
+    tracing::info!(kind = %info.kind, path, sha256 = %info.sha256, sessions = info.sessions, "model loaded");
+    Ok((Loaded { info, pool: SessionPool::new(sessions) }, contract))
+}
+
+/// Planar NCHW float32 of one RGB image.
+fn planar(image: &RgbImage) -> Vec<f32> {
+    let n = image.width() * image.height();
+    let mut out = vec![0.0; 3 * n];
+    for (i, p) in image.data().iter().enumerate() {
+        for c in 0..3 {
+            out[c * n + i] = p[c];
+        }
+    }
+    out
+}
+
+fn run_error(kind: ModelKind) -> impl Fn(ort::Error) -> String {
+    move |e| format!("running the {} model: {e}", kind.as_str())
+}
+
+/// The patch-descriptor model.
+pub struct PatchDescriptor {
+    loaded: Loaded,
+    input: (usize, usize),
+    stride: usize,
+    dim: usize,
+}
+
+impl PatchDescriptor {
+    /// What was loaded.
+    pub fn info(&self) -> &ModelInfo {
+        &self.loaded.info
+    }
+
+    /// Input (width, height) the frame is resized to.
+    pub fn input_size(&self) -> (usize, usize) {
+        self.input
+    }
+
+    /// Descriptors of `image`, resized to the model's input first.
+    pub fn describe(&self, image: &RgbImage) -> Result<DescriptorGrid, String> {
+        let (w, h) = self.input;
+        let resized = resize_bilinear(image, w, h);
+        let input =
+            Tensor::from_array(([1usize, 3, h, w], planar(&resized))).map_err(run_error(ModelKind::PatchDescriptor))?;
+        let (rows, cols) = (h / self.stride, w / self.stride);
+        let values = self.loaded.pool.with_session(|session| {
+            let outputs = session.run(ort::inputs!["image" => input]).map_err(run_error(ModelKind::PatchDescriptor))?;
+            let (_, data) =
+                outputs["descriptors"].try_extract_tensor::<f32>().map_err(run_error(ModelKind::PatchDescriptor))?;
+            Ok::<_, String>(data.to_vec())
+        })?;
+        DescriptorGrid::from_channel_major(rows, cols, self.dim, self.stride, &values).map_err(|e| e.to_string())
+    }
+}
+
+/// The masked change detector.
+pub struct ChangeDetector {
+    loaded: Loaded,
+    input: (usize, usize),
+    attention_grid: (usize, usize),
+    polarity: Polarity,
+    threshold: f32,
+}
+
+impl ChangeDetector {
+    /// What was loaded.
+    pub fn info(&self) -> &ModelInfo {
+        &self.loaded.info
+    }
+
+    /// Attention grid (rows, columns) the model takes.
+    pub fn attention_grid(&self) -> (usize, usize) {
+        self.attention_grid
+    }
+
+    /// Polarity the model was trained with.
+    pub fn polarity(&self) -> Polarity {
+        self.polarity
+    }
+
+    /// Threshold chosen on validation data.
+    pub fn threshold(&self) -> f32 {
+        self.threshold
+    }
+
+    /// Change probability at the model's input size. `live` and `reference` (already warped) are resized to
+    /// it; `attention` must be `attention_grid` in size.
+    pub fn predict(&self, live: &RgbImage, reference: &RgbImage, attention: &Mask) -> Result<GrayImage, String> {
+        let kind = ModelKind::ChangeDetector;
+        let (w, h) = self.input;
+        let (rows, cols) = self.attention_grid;
+        if (attention.height(), attention.width()) != (rows, cols) {
+            return Err(format!(
+                "attention grid is {}x{}, the model takes {rows}x{cols}",
+                attention.height(),
+                attention.width()
+            ));
+        }
+        let tensor = |image: &RgbImage| {
+            Tensor::from_array(([1usize, 3, h, w], planar(&resize_bilinear(image, w, h)))).map_err(run_error(kind))
+        };
+        let (live, reference) = (tensor(live)?, tensor(reference)?);
+        let mask: Vec<f32> = attention.data().iter().map(|&b| if b { 1.0 } else { 0.0 }).collect();
+        let attention = Tensor::from_array(([1usize, 1, rows, cols], mask)).map_err(run_error(kind))?;
+        let prob = self.loaded.pool.with_session(|session| {
+            let outputs = session
+                .run(ort::inputs!["live" => live, "reference" => reference, "attention" => attention])
+                .map_err(run_error(kind))?;
+            let (_, data) = outputs["change_prob"].try_extract_tensor::<f32>().map_err(run_error(kind))?;
+            Ok::<_, String>(data.to_vec())
+        })?;
+        GrayImage::from_vec(w, h, prob).map_err(|e| e.to_string())
+    }
+}
+
+/// The models the service runs; either may be absent (not configured).
+#[derive(Default)]
+pub struct Models {
+    /// Stage 2 (and the stage 1 prior).
+    pub descriptor: Option<PatchDescriptor>,
+    /// Stage 3.
+    pub detector: Option<ChangeDetector>,
+}
+
+impl Models {
+    /// Loads and checks every configured model.
+    pub fn load(config: &InferenceConfig) -> Result<Self, String> {
+        let configured = |path: &str| !path.trim().is_empty();
+        let descriptor = configured(&config.descriptor_model)
+            .then(|| {
+                let key = "inference.descriptor_model";
+                let (loaded, contract) =
+                    load(key, &config.descriptor_model, ModelKind::PatchDescriptor, check_descriptor, config)?;
+                let DescriptorContract { input, stride, dim } = contract;
+                Ok::<_, String>(PatchDescriptor { loaded, input, stride, dim })
+            })
+            .transpose()?;
+        let detector = configured(&config.detector_model)
+            .then(|| {
+                let key = "inference.detector_model";
+                let (loaded, contract) =
+                    load(key, &config.detector_model, ModelKind::ChangeDetector, check_detector, config)?;
+                let DetectorContract { input, attention_grid, polarity, threshold } = contract;
+                Ok::<_, String>(ChangeDetector { loaded, input, attention_grid, polarity, threshold })
+            })
+            .transpose()?;
+        Ok(Self { descriptor, detector })
+    }
+
+    /// What is loaded.
+    pub fn infos(&self) -> Vec<ModelInfo> {
+        self.descriptor.iter().map(|d| d.info().clone()).chain(self.detector.iter().map(|d| d.info().clone())).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::inference::init_runtime;
+
+    /// Every shipped model loads through ort, fits its contract and computes what the contract says.
+    #[test]
+    fn the_shipped_models_fit_their_contracts_and_run() {
+        let config = Config::defaults().inference;
+        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
+        let models = Models::load(&config).unwrap();
+        let descriptor = models.descriptor.as_ref().unwrap();
+        assert_eq!((descriptor.input, descriptor.stride, descriptor.dim), ((640, 480), 16, 128));
+        let detector = models.detector.as_ref().unwrap();
+        assert_eq!((detector.input, detector.attention_grid), ((512, 384), (30, 40)));
+        assert_eq!(models.infos().len(), 2);
+
+        let image = RgbImage::from_fn(320, 240, |x, y| [(x % 7) as f32 / 7.0, (y % 5) as f32 / 5.0, 0.5]);
+        let grid = descriptor.describe(&image).unwrap();
+        assert_eq!((grid.rows(), grid.cols(), grid.dim()), (30, 40, 128));
+        for cell in 0..grid.len() {
+            let norm: f32 = grid.cell(cell).iter().map(|v| v * v).sum::<f32>().sqrt();
+            assert!((norm - 1.0).abs() < 1e-3, "cell {cell} has norm {norm}");
+        }
+        let prob = detector.predict(&image, &image, &Mask::new(40, 30, true)).unwrap();
+        assert_eq!((prob.width(), prob.height()), (512, 384));
+        assert!(prob.data().iter().all(|p| (0.0..=1.0).contains(p)));
+        assert!(detector.predict(&image, &image, &Mask::new(40, 20, true)).is_err());
+    }
+}

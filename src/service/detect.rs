@@ -1,0 +1,245 @@
+//! The detection use case: pair the live pose, load the reference frame and
+//! the sequence's descriptors, run the pipeline on the blocking pool, store
+//! the live frame, mask and confidence map as blobs and the result as one row.
+
+use std::time::Instant;
+
+use bytes::Bytes;
+use uuid::Uuid;
+
+use super::pipeline::{Settings, Timings, detect, prepare};
+use super::png::{mask_png, unit_png};
+use super::references::{parse_pose, parse_time};
+use super::{Caller, PairingOverrides, Service, decode_image};
+use crate::domain::{Detection, Invalid, ModelVersion, PairedFrame, SiteId, StageSwitches};
+use crate::error::{Error, Result};
+use crate::vision::DescriptorGrid;
+use crate::vision::attention::Polarity;
+
+/// Default smallest change region, pixels: specks below it are noise.
+pub const DEFAULT_MIN_REGION_AREA: u32 = 16;
+/// Largest accepted `min_region_area_px`.
+pub const MAX_MIN_REGION_AREA: u32 = 1 << 20;
+
+/// Per-request options; every field is optional.
+#[derive(Debug, Clone, Default, serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DetectOptions {
+    /// Pairing overrides, including T (`sequence_half_length`).
+    #[serde(default)]
+    pub pairing: PairingOverrides,
+    /// Stage 1 (warping); default on.
+    pub warp: Option<bool>,
+    /// Stage 2 (attention mask); default on.
+    pub attention: Option<bool>,
+    /// Stage 4's product with the alignment certainty; default on.
+    pub uncertainty: Option<bool>,
+    /// Attention polarity; default: the one the model was trained with.
+    pub polarity: Option<Polarity>,
+    /// Threshold on the change confidence, in (0, 1); default: the model's.
+    pub threshold: Option<f32>,
+    /// Smallest region kept, pixels (default 16).
+    pub min_region_area_px: Option<u32>,
+    /// Return the confidence map as a PNG.
+    #[serde(default)]
+    pub return_probability: bool,
+    /// Return the attention grid.
+    #[serde(default)]
+    pub return_attention: bool,
+}
+
+/// A detection request as the adapters receive it.
+#[derive(Debug, Clone)]
+pub struct DetectInput {
+    /// Live pose; `None` when the client sent none.
+    pub pose: Option<(f64, f64, f64)>,
+    /// RFC 3339 capture time.
+    pub captured_at: String,
+    /// Encoded live frame.
+    pub image: Bytes,
+    /// Options.
+    pub options: DetectOptions,
+}
+
+/// The attention grid, row-major, 1 = attended.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct AttentionGrid {
+    /// Grid rows.
+    pub rows: u32,
+    /// Grid columns.
+    pub cols: u32,
+    /// `rows × cols` values, 0 or 1.
+    pub cells: Vec<u8>,
+}
+
+/// The answer to a detection request.
+#[derive(Debug, Clone)]
+pub struct DetectionOutcome {
+    /// The stored result.
+    pub detection: Detection,
+    /// The change mask.
+    pub mask_png: Bytes,
+    /// The confidence map, when asked for.
+    pub probability_png: Option<Bytes>,
+    /// The attention grid, when asked for.
+    pub attention: Option<AttentionGrid>,
+}
+
+fn validate(options: &DetectOptions) -> Result<()> {
+    if let Some(t) = options.threshold
+        && !(t > 0.0 && t < 1.0)
+    {
+        return Err(Invalid::new("options.threshold", format!("must be in (0, 1), got {t}")).into());
+    }
+    if let Some(a) = options.min_region_area_px
+        && !(1..=MAX_MIN_REGION_AREA).contains(&a)
+    {
+        return Err(Invalid::new(
+            "options.min_region_area_px",
+            format!("must be in 1..={MAX_MIN_REGION_AREA}, got {a}"),
+        )
+        .into());
+    }
+    Ok(())
+}
+
+impl Service {
+    /// Runs detection on one live frame and stores the result.
+    pub async fn detect(&self, caller: &Caller, site: &str, input: DetectInput) -> Result<DetectionOutcome> {
+        let started = Instant::now();
+        let models = self.inner.models.clone();
+        let (Some(descriptor), Some(detector)) = (&models.descriptor, &models.detector) else {
+            return Err(Error::Unavailable(
+                "models not loaded: detection needs inference.descriptor_model and inference.detector_model".into(),
+            ));
+        };
+        let site_id = SiteId::parse(site)?;
+        let captured_at = parse_time("captured_at", &input.captured_at)?;
+        validate(&input.options)?;
+        let options = input.options;
+        let mut timings = Timings::default();
+        let pairing_start = Instant::now();
+        let live_pose = parse_pose(input.pose)?;
+        let paired = self.pair(caller, site, input.pose, &options.pairing).await?;
+        timings.since("pairing", pairing_start);
+
+        let load_start = Instant::now();
+        let blobs = &self.inner.storage.blobs;
+        let reference_bytes = blobs.get(&paired.matched.reference.blob_key).await.map_err(Error::Internal)?;
+        let mut sequence_blobs = Vec::with_capacity(paired.sequence.len());
+        for frame in &paired.sequence {
+            sequence_blobs.push(match &frame.reference.descriptor_key {
+                Some(key) => (true, blobs.get(key).await.map_err(Error::Internal)?),
+                None => (false, blobs.get(&frame.reference.blob_key).await.map_err(Error::Internal)?),
+            });
+        }
+        timings.since("load", load_start);
+
+        let matched = paired.sequence.iter().position(|f| f.reference.id == paired.matched.reference.id).unwrap_or(0);
+        let stages = StageSwitches {
+            warp: options.warp.unwrap_or(true),
+            attention: options.attention.unwrap_or(true),
+            uncertainty: options.uncertainty.unwrap_or(true),
+        };
+        let polarity = if stages.attention { options.polarity.unwrap_or(detector.polarity()) } else { Polarity::None };
+        let settings = Settings {
+            stages: StageSwitches { attention: polarity != Polarity::None, ..stages },
+            polarity,
+            threshold: options.threshold.unwrap_or(detector.threshold()),
+            min_region_area: options.min_region_area_px.unwrap_or(DEFAULT_MIN_REGION_AREA) as usize,
+            matched,
+        };
+        let limits = self.inner.limits.clone();
+        let image = input.image.clone();
+        let return_probability = options.return_probability;
+        let cpu_models = models.clone();
+        let (checked, detected, mask_bytes, probability_bytes, timings) = self
+            .run_cpu(move || {
+                let (descriptor, detector) = (
+                    cpu_models.descriptor.as_ref().expect("checked above"),
+                    cpu_models.detector.as_ref().expect("checked above"),
+                );
+                let mut timings = timings;
+                let (checked, live) = timings.time("decode", || decode_image(&image, &limits))?;
+                let (_, reference) = timings.time("decode_reference", || decode_image(&reference_bytes, &limits))?;
+                let internal = |e: String| Error::internal(anyhow::anyhow!(e));
+                let sequence = timings.time("reference_descriptors", || {
+                    sequence_blobs
+                        .iter()
+                        .map(|(is_grid, bytes)| {
+                            if *is_grid {
+                                DescriptorGrid::decode(bytes)
+                                    .ok_or_else(|| Error::internal(anyhow::anyhow!("stored descriptors are corrupt")))
+                            } else {
+                                let (_, rgb) = decode_image(bytes, &limits)?;
+                                descriptor.describe(&rgb).map_err(internal)
+                            }
+                        })
+                        .collect::<Result<Vec<_>>>()
+                })?;
+                let prepared =
+                    prepare(descriptor, &live, &reference, &sequence, &settings, &mut timings).map_err(internal)?;
+                let size = (checked.width as usize, checked.height as usize);
+                let detected = detect(detector, &prepared, size, &settings, &mut timings).map_err(internal)?;
+                let mask_bytes = mask_png(&detected.mask)?;
+                let probability_bytes = unit_png(&detected.confidence)?;
+                Ok((checked, detected, mask_bytes, probability_bytes, timings))
+            })
+            .await?;
+
+        let store_start = Instant::now();
+        let live_key = blobs.put_image(input.image).await.map_err(Error::Internal)?;
+        let mask_key = blobs.put_image(mask_bytes.clone()).await.map_err(Error::Internal)?;
+        let probability_key = blobs.put_image(probability_bytes.clone()).await.map_err(Error::Internal)?;
+        let frame_confidence = detected.regions.iter().map(|r| r.confidence).fold(0.0, f64::max);
+        let mut timings = timings;
+        let mut detection = Detection {
+            id: Uuid::new_v4(),
+            site: site_id,
+            pose: live_pose,
+            captured_at,
+            created_at: chrono::Utc::now(),
+            width: checked.width,
+            height: checked.height,
+            reference: PairedFrame {
+                id: paired.matched.reference.id,
+                run: paired.matched.reference.run.clone(),
+                index: paired.matched.reference.index,
+                distance_m: paired.matched.distance_m,
+                yaw_difference_deg: paired.matched.yaw_difference_deg,
+            },
+            sequence: paired.sequence.iter().map(|f| f.reference.id).collect(),
+            stages: settings.stages,
+            polarity: settings.polarity,
+            threshold: settings.threshold,
+            changed_pixels: detected.mask.data().iter().filter(|&&m| m).count() as u64,
+            frame_confidence,
+            regions: detected.regions,
+            timings: Vec::new(),
+            models: [descriptor.info(), detector.info()]
+                .into_iter()
+                .map(|m| ModelVersion { kind: m.kind.clone(), sha256: m.sha256.clone() })
+                .collect(),
+            live_key,
+            mask_key,
+            probability_key,
+        };
+        timings.since("store", store_start);
+        timings.since("total", started);
+        detection.timings = timings.0;
+        self.inner.storage.db.insert_detection(&detection).await?;
+        tracing::info!(caller = %caller.identity, site = %detection.site, id = %detection.id, regions = detection.regions.len(),
+            frame_confidence, total_ms = started.elapsed().as_millis() as u64, "detection");
+        let attention = options.return_attention.then(|| AttentionGrid {
+            rows: detected.attention.height() as u32,
+            cols: detected.attention.width() as u32,
+            cells: detected.attention.data().iter().map(|&b| u8::from(b)).collect(),
+        });
+        Ok(DetectionOutcome {
+            detection,
+            mask_png: mask_bytes,
+            probability_png: return_probability.then_some(probability_bytes),
+            attention,
+        })
+    }
+}

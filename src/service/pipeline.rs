@@ -1,0 +1,159 @@
+//! Stages 1–4 of detection on decoded frames (DESIGN §2): synchronous, run on
+//! the blocking pool. The stages are composed here, once, so that the service
+//! and `changedet preprocess` compute exactly the same thing.
+//!
+//! Everything runs at the descriptor model's input size (the *working size*,
+//! 640×480 for the shipped model); the change detector's input is resized from
+//! it and its probability back to it, and the final confidence map is resized
+//! to the live frame's own size for the mask and regions.
+//!
+//! Post-processing multiplies the change probability by the alignment
+//! *certainty* `1 − u`: DESIGN §2 writes `prob · uncertainty`, but with
+//! `u = 1` meaning "no reliable correspondence" that would keep exactly the
+//! badly aligned pixels; the paper's intent (suppress changes where the warp
+//! cannot be trusted) is the product with `1 − u`.
+
+use std::time::Instant;
+
+use crate::domain::{StageSwitches, StageTiming};
+use crate::inference::{ChangeDetector, PatchDescriptor};
+use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
+use crate::vision::flow::DisParams;
+use crate::vision::regions::{Region, regions};
+use crate::vision::resize::{resize_bilinear, resize_nearest};
+use crate::vision::uncertainty::{UncertaintyParams, align};
+use crate::vision::warp::warp;
+use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
+
+/// How one detection runs.
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// Stage switches.
+    pub stages: StageSwitches,
+    /// Polarity of the attention mask (ignored when attention is off).
+    pub polarity: Polarity,
+    /// Threshold on the change confidence.
+    pub threshold: f32,
+    /// Smallest region kept, pixels of the live frame.
+    pub min_region_area: usize,
+    /// Position of the matched frame in the sequence.
+    pub matched: usize,
+}
+
+/// What stages 1–2 produce: the inputs of the change detector.
+pub struct Prepared {
+    /// Live frame at the working size.
+    pub live: RgbImage,
+    /// Reference warped onto the live view (black where it has no correspondence), working size.
+    pub warped: RgbImage,
+    /// Alignment uncertainty in `[0, 1]`, working size (zeros without warping).
+    pub uncertainty: GrayImage,
+    /// Attention over the descriptor grid.
+    pub attention: Mask,
+}
+
+/// What the whole pipeline produces.
+pub struct Detected {
+    /// Change confidence per live pixel, in `[0, 1]`.
+    pub confidence: GrayImage,
+    /// Pixels of kept regions.
+    pub mask: Mask,
+    /// Regions, largest first.
+    pub regions: Vec<Region>,
+    /// Attention over the descriptor grid.
+    pub attention: Mask,
+}
+
+/// Accumulates per-stage wall times.
+#[derive(Default)]
+pub struct Timings(pub Vec<StageTiming>);
+
+impl Timings {
+    /// Runs `work` and records its time under `stage`.
+    pub fn time<T>(&mut self, stage: &str, work: impl FnOnce() -> T) -> T {
+        let start = Instant::now();
+        let out = work();
+        self.since(stage, start);
+        out
+    }
+
+    /// Records the time from `start` to now under `stage`.
+    pub fn since(&mut self, stage: &str, start: Instant) {
+        self.0.push(StageTiming { stage: stage.to_owned(), ms: start.elapsed().as_secs_f64() * 1e3 });
+    }
+}
+
+/// Stages 1 and 2: live descriptors, matching against the sequence, the attention mask, alignment and warp.
+pub fn prepare(
+    descriptor: &PatchDescriptor,
+    live: &RgbImage,
+    reference: &RgbImage,
+    sequence: &[DescriptorGrid],
+    settings: &Settings,
+    timings: &mut Timings,
+) -> Result<Prepared, String> {
+    let (w, h) = descriptor.input_size();
+    let (live, reference) = (resize_bilinear(live, w, h), resize_bilinear(reference, w, h));
+    let live_grid = timings.time("descriptors", || descriptor.describe(&live))?;
+    let params = AttentionParams::default();
+    let attending = settings.stages.attention && settings.polarity != Polarity::None;
+    let (matches, prior) = timings.time("attention", || {
+        if attending {
+            let found = match_sequence(&live_grid, sequence, &params);
+            let prior = found.get(settings.matched).and_then(|m| m.as_ref()).and_then(|m| m.homography);
+            (found.into_iter().flatten().collect::<Vec<ReferenceMatch>>(), prior)
+        } else {
+            let prior = sequence
+                .get(settings.matched)
+                .filter(|r| r.same_layout(&live_grid))
+                .and_then(|r| match_reference(&live_grid, r, &params).homography);
+            (Vec::new(), prior)
+        }
+    });
+    let polarity = if attending { settings.polarity } else { Polarity::None };
+    let attention = combine(&live_grid, &matches, polarity);
+    let (warped, uncertainty) = if settings.stages.warp {
+        let alignment = timings.time("alignment", || {
+            align(
+                &live.to_gray(),
+                &reference.to_gray(),
+                prior.as_ref(),
+                &DisParams::default(),
+                &UncertaintyParams::default(),
+            )
+        });
+        let alignment = alignment.map_err(|e| e.to_string())?;
+        let warped = timings.time("warp", || warp(&reference, &alignment.flow)).map_err(|e| e.to_string())?;
+        let image =
+            RgbImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { warped.image.get(x, y) } else { [0.0; 3] });
+        (image, alignment.uncertainty)
+    } else {
+        (reference, GrayImage::new(w, h, 0.0))
+    };
+    Ok(Prepared { live, warped, uncertainty, attention })
+}
+
+/// Stages 3 and 4: the change detector and post-processing, at the live frame's `size`.
+pub fn detect(
+    detector: &ChangeDetector,
+    prepared: &Prepared,
+    size: (usize, usize),
+    settings: &Settings,
+    timings: &mut Timings,
+) -> Result<Detected, String> {
+    let (w, h) = (prepared.live.width(), prepared.live.height());
+    let (rows, cols) = detector.attention_grid();
+    let attention = resize_nearest(&prepared.attention, cols, rows);
+    let prob = timings.time("detector", || detector.predict(&prepared.live, &prepared.warped, &attention))?;
+    timings.time("postprocess", || {
+        let prob = resize_bilinear(&prob, w, h);
+        let confidence = if settings.stages.uncertainty {
+            GrayImage::from_fn_par(w, h, |x, y| prob.get(x, y) * (1.0 - prepared.uncertainty.get(x, y)))
+        } else {
+            prob
+        };
+        let confidence = resize_bilinear(&confidence, size.0, size.1);
+        let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
+        Ok(Detected { confidence, mask, regions, attention: prepared.attention.clone() })
+    })
+}

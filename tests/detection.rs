@@ -1,0 +1,386 @@
+//! Detection end to end through the running server, on simulator data: a
+//! data set is rendered once per test binary, the references near its live
+//! frames are registered over HTTP, and live frames are sent over HTTP and
+//! gRPC.
+
+mod common;
+
+use std::sync::OnceLock;
+
+use base64::Engine;
+use changedet::grpc::pb;
+use changedet::grpc::pb::change_detection_client::ChangeDetectionClient;
+use changedet::sim::{Dataset, Domain, FrameEntry, Preset, RunKind, SimConfig, generate};
+use common::{Backend, TestData, TestServer};
+use serde_json::{Value, json};
+use tempfile::TempDir;
+
+const SITE: &str = "office";
+
+/// One office data set: a reference run at 0.3 m spacing and one live run of three frames with new objects.
+fn dataset() -> &'static (TempDir, Dataset) {
+    static DATA: OnceLock<(TempDir, Dataset)> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = SimConfig { live_runs: 1, live_frames: 3, ..Preset::Small.config() };
+        generate(dir.path(), &cfg, "test", 5, &[Domain::Office]).unwrap();
+        let ds = Dataset::load(dir.path()).unwrap();
+        (dir, ds)
+    })
+}
+
+fn runs(kind: RunKind) -> Vec<(String, FrameEntry)> {
+    let ds = &dataset().1;
+    let domain = ds.domain(Domain::Office).unwrap();
+    domain
+        .runs
+        .iter()
+        .filter(|r| r.kind == kind)
+        .flat_map(|r| r.frames.iter().map(move |f| (r.id.clone(), f.clone())))
+        .collect()
+}
+
+fn file(rel: &str) -> Vec<u8> {
+    std::fs::read(dataset().1.root.join(rel)).unwrap()
+}
+
+/// Registers the references within 2 m of any live frame.
+async fn register_references(server: &TestServer) {
+    server.create_site(SITE).await;
+    let live = runs(RunKind::Live);
+    for (run, f) in runs(RunKind::Reference) {
+        let near = live.iter().any(|(_, l)| (l.slam_pose.x - f.slam_pose.x).hypot(l.slam_pose.y - f.slam_pose.y) < 2.0);
+        if near {
+            let p = f.slam_pose;
+            let meta = common::metadata(&run, f.index as u64, p.x, p.y, p.yaw);
+            let (status, body) = server.register(SITE, meta, file(&f.rgb)).await;
+            assert_eq!(status, 201, "{body}");
+        }
+    }
+}
+
+async fn detect(server: &TestServer, frame: &FrameEntry, options: Value) -> (u16, Value) {
+    let p = frame.slam_pose;
+    let meta =
+        json!({"pose": {"x": p.x, "y": p.y, "yaw": p.yaw}, "captured_at": "2026-12-12T10:00:00Z", "options": options});
+    detect_raw(server, meta.to_string(), file(&frame.rgb)).await
+}
+
+async fn detect_raw(server: &TestServer, metadata: String, image: Vec<u8>) -> (u16, Value) {
+    let form = reqwest::multipart::Form::new()
+        .part("metadata", reqwest::multipart::Part::text(metadata).mime_str("application/json").unwrap())
+        .part("image", reqwest::multipart::Part::bytes(image).file_name("live"));
+    let r = server.client.post(server.url(&format!("/v1/sites/{SITE}/detect"))).multipart(form).send().await.unwrap();
+    (r.status().as_u16(), r.json().await.unwrap())
+}
+
+fn png_field(body: &Value, field: &str) -> image::GrayImage {
+    let bytes = base64::engine::general_purpose::STANDARD.decode(body[field].as_str().unwrap()).unwrap();
+    image::load_from_memory(&bytes).unwrap().into_luma8()
+}
+
+fn ground_truth(frame: &FrameEntry) -> image::GrayImage {
+    image::load_from_memory(&file(frame.mask.as_ref().unwrap())).unwrap().into_luma8()
+}
+
+fn iou(mask: &image::GrayImage, truth: &image::GrayImage) -> (f64, u64) {
+    let (mut inter, mut union) = (0u64, 0u64);
+    for (m, t) in mask.pixels().zip(truth.pixels()) {
+        let (m, t) = (m[0] > 127, t[0] > 127);
+        inter += u64::from(m && t);
+        union += u64::from(m || t);
+    }
+    (if union == 0 { 0.0 } else { inter as f64 / union as f64 }, inter)
+}
+
+fn stage_names(body: &Value) -> Vec<String> {
+    body["timings"].as_array().unwrap().iter().map(|t| t["stage"].as_str().unwrap().to_owned()).collect()
+}
+
+async fn detects_stores_and_serves_results(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let live = runs(RunKind::Live);
+    let options = json!({"return_probability": true, "return_attention": true, "pairing": {"sequence_half_length": 2}});
+    let mut overlapping = 0;
+    for (_, frame) in &live {
+        let (status, body) = detect(&server, frame, options.clone()).await;
+        assert_eq!(status, 201, "{body}");
+        let mask = png_field(&body, "mask_png");
+        assert_eq!(mask.dimensions(), (640, 480));
+        assert!(mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
+        let changed = mask.pixels().filter(|p| p[0] == 255).count() as u64;
+        assert_eq!(body["changed_pixels"].as_u64().unwrap(), changed);
+        assert_eq!(png_field(&body, "probability_png").dimensions(), (640, 480));
+        assert_eq!((body["attention"]["rows"].as_u64(), body["attention"]["cols"].as_u64()), (Some(30), Some(40)));
+        assert!(body["sequence"].as_array().unwrap().len() <= 5);
+        assert_eq!(body["models"].as_array().unwrap().len(), 2);
+        for stage in ["pairing", "descriptors", "attention", "alignment", "warp", "detector", "postprocess", "store"] {
+            assert!(stage_names(&body).iter().any(|s| s == stage), "no {stage} timing in {:?}", stage_names(&body));
+        }
+        let (iou, inter) = iou(&mask, &ground_truth(frame));
+        eprintln!(
+            "frame {}: IoU {iou:.3}, {changed} changed pixels, confidence {}",
+            frame.index, body["frame_confidence"]
+        );
+        overlapping += usize::from(inter > 0);
+        for region in body["regions"].as_array().unwrap() {
+            assert!(region["area"].as_u64().unwrap() >= 16);
+            assert!((0.0..=1.0).contains(&region["confidence"].as_f64().unwrap()));
+        }
+
+        // Stored: the change, its mask as answered, the overlay and the live frame as sent.
+        let id = body["id"].as_str().unwrap();
+        let (status, stored) = server.get_json(&format!("/v1/sites/{SITE}/changes/{id}")).await;
+        assert_eq!(status, 200, "{stored}");
+        assert_eq!(stored["regions"], body["regions"]);
+        assert_eq!(stored["reference"], body["reference"]);
+        let get = |image: &str| server.client.get(server.url(&format!("/v1/sites/{SITE}/changes/{id}/{image}"))).send();
+        let stored_mask = get("mask.png").await.unwrap();
+        assert_eq!(stored_mask.headers()["content-type"], "image/png");
+        assert_eq!(image::load_from_memory(&stored_mask.bytes().await.unwrap()).unwrap().into_luma8(), mask);
+        let overlay = image::load_from_memory(&get("overlay.png").await.unwrap().bytes().await.unwrap()).unwrap();
+        assert_eq!((overlay.width(), overlay.height()), (640, 480));
+        assert_eq!(get("live").await.unwrap().bytes().await.unwrap().to_vec(), file(&frame.rgb));
+        assert_eq!(get("nope.png").await.unwrap().status(), 404);
+    }
+    // Reported, not asserted: the shipped development detector (models/README.md) is not yet trained on the
+    // pipeline's own output, and its masks do not reliably overlap new objects.
+    eprintln!("{overlapping} of {} live frames have a mask overlapping the new objects", live.len());
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_request_gives_the_same_answer_and_switches_change_what_they_should() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let frame = &runs(RunKind::Live)[0].1;
+    let base = json!({"return_probability": true, "return_attention": true, "pairing": {"sequence_half_length": 0}});
+    let with = |extra: Value| {
+        let mut o = base.clone();
+        o.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+        o
+    };
+    let (_, a) = detect(&server, frame, base.clone()).await;
+    let (_, b) = detect(&server, frame, base.clone()).await;
+    assert_ne!(a["id"], b["id"]);
+    for field in ["mask_png", "probability_png", "regions", "attention", "reference", "sequence"] {
+        assert_eq!(a[field], b[field], "{field} differs between identical requests");
+    }
+
+    // T = 0: the sequence is the matched frame alone, so the two polarities are exact complements.
+    let (_, inliers) = detect(&server, frame, with(json!({"polarity": "inliers"}))).await;
+    let (_, unexplained) = detect(&server, frame, with(json!({"polarity": "unexplained"}))).await;
+    let cells =
+        |b: &Value| b["attention"]["cells"].as_array().unwrap().iter().map(|c| c.as_u64().unwrap()).collect::<Vec<_>>();
+    assert_eq!(inliers["sequence"].as_array().unwrap().len(), 1);
+    assert!(cells(&inliers).iter().zip(cells(&unexplained)).all(|(x, y)| x + y == 1));
+    assert!(cells(&inliers).contains(&1), "the matched reference verifies no live patch");
+
+    let (_, no_attention) = detect(&server, frame, with(json!({"attention": false}))).await;
+    assert!(cells(&no_attention).iter().all(|&c| c == 1));
+    assert_eq!(no_attention["stages"]["attention"], false);
+    assert_eq!(no_attention["polarity"], "none");
+
+    let (_, no_warp) = detect(&server, frame, with(json!({"warp": false}))).await;
+    assert_eq!(no_warp["stages"]["warp"], false);
+    assert!(!stage_names(&no_warp).iter().any(|s| s == "alignment" || s == "warp"));
+    assert_ne!(no_warp["probability_png"], a["probability_png"]);
+
+    // Without the certainty product the confidence can only grow.
+    let (_, no_uncertainty) = detect(&server, frame, with(json!({"uncertainty": false}))).await;
+    let (with_u, without_u) = (png_field(&a, "probability_png"), png_field(&no_uncertainty, "probability_png"));
+    assert!(with_u.pixels().zip(without_u.pixels()).all(|(p, q)| p[0] <= q[0].saturating_add(1)));
+    assert!(with_u.pixels().zip(without_u.pixels()).any(|(p, q)| p[0] < q[0]));
+
+    // A higher threshold keeps fewer pixels.
+    let (_, strict) = detect(&server, frame, with(json!({"threshold": 0.95}))).await;
+    assert!(strict["changed_pixels"].as_u64() <= a["changed_pixels"].as_u64());
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_detection_requests_are_refused_with_the_reason() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let frame = &runs(RunKind::Live)[0].1;
+    let meta = |pose: Value, options: Value| {
+        json!({"pose": pose, "captured_at": "2026-12-12T10:00:00Z", "options": options}).to_string()
+    };
+    let pose = json!({"x": frame.slam_pose.x, "y": frame.slam_pose.y, "yaw": frame.slam_pose.yaw});
+    let cases: Vec<(String, Vec<u8>, u16, &str)> = vec![
+        (meta(json!({"x": 500.0, "y": 500.0, "yaw": 0.0}), json!({})), file(&frame.rgb), 422, "m away"),
+        (meta(pose.clone(), json!({})), b"not an image".to_vec(), 422, "neither PNG nor JPEG"),
+        (meta(pose.clone(), json!({"threshold": 1.5})), file(&frame.rgb), 400, "options.threshold"),
+        (meta(pose.clone(), json!({"min_region_area_px": 0})), file(&frame.rgb), 400, "options.min_region_area_px"),
+        (meta(pose.clone(), json!({"polarity": "sideways"})), file(&frame.rgb), 400, "polarity"),
+        (meta(pose.clone(), json!({"warp": false, "speed": 2})), file(&frame.rgb), 400, "speed"),
+        (
+            meta(pose.clone(), json!({"pairing": {"sequence_half_length": 1000}})),
+            file(&frame.rgb),
+            400,
+            "sequence_half_length",
+        ),
+        (meta(json!({"x": 1.0, "y": f64::MAX, "yaw": 0.0}), json!({})), file(&frame.rgb), 400, "pose"),
+        (json!({"pose": pose, "captured_at": "yesterday"}).to_string(), file(&frame.rgb), 400, "captured_at"),
+    ];
+    for (metadata, image, status, needle) in cases {
+        let (got, body) = detect_raw(&server, metadata.clone(), image).await;
+        assert_eq!(got, status, "{metadata}: {body}");
+        assert!(body.to_string().contains(needle), "{metadata}: {body} does not mention {needle:?}");
+    }
+    let (status, body) = server.get_json(&format!("/v1/sites/{SITE}/changes/not-a-uuid")).await;
+    assert_eq!(status, 400, "{body}");
+    let (status, _) = server.get_json(&format!("/v1/sites/{SITE}/changes/{}", uuid::Uuid::new_v4())).await;
+    assert_eq!(status, 404);
+
+    // gRPC maps the same cases to their codes.
+    let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let request = |x: f64, image: Vec<u8>| pb::DetectRequest {
+        site_id: SITE.into(),
+        pose: Some(pb::Pose { x, y: frame.slam_pose.y, yaw: frame.slam_pose.yaw }),
+        captured_at: "2026-12-12T10:00:00Z".into(),
+        image,
+        options: None,
+    };
+    let far = grpc.detect(request(500.0, file(&frame.rgb))).await.unwrap_err();
+    assert_eq!(far.code(), tonic::Code::FailedPrecondition, "{far:?}");
+    assert!(far.message().contains("m away"), "{}", far.message());
+    let bad = grpc.detect(request(frame.slam_pose.x, b"nope".to_vec())).await.unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_detects_unary_and_over_a_stream_that_survives_a_bad_frame() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let live = runs(RunKind::Live);
+    let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let request = |frame: &FrameEntry, image: Vec<u8>| pb::DetectRequest {
+        site_id: SITE.into(),
+        pose: Some(pb::Pose { x: frame.slam_pose.x, y: frame.slam_pose.y, yaw: frame.slam_pose.yaw }),
+        captured_at: "2026-12-12T10:00:00Z".into(),
+        image,
+        options: Some(pb::DetectOptions {
+            pairing: Some(pb::PairingOptions { sequence_half_length: Some(1), ..Default::default() }),
+            ..Default::default()
+        }),
+    };
+    let unary = grpc.detect(request(&live[0].1, file(&live[0].1.rgb))).await.unwrap().into_inner();
+    let change = unary.change.unwrap();
+    assert_eq!(image::load_from_memory(&unary.mask_png).unwrap().width(), 640);
+    let stored = grpc
+        .get_change(pb::GetChangeRequest { site_id: SITE.into(), change_id: change.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stored.regions, change.regions);
+    let overlay = grpc
+        .get_change_image(pb::GetChangeImageRequest {
+            site_id: SITE.into(),
+            change_id: change.id.clone(),
+            image: "overlay".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(overlay.content_type, "image/png");
+
+    let frames = vec![
+        request(&live[0].1, file(&live[0].1.rgb)),
+        request(&live[1].1, b"broken".to_vec()),
+        request(&live[1].1, file(&live[1].1.rgb)),
+    ];
+    let mut answers = grpc.detect_stream(tokio_stream::iter(frames)).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    while let Some(answer) = answers.message().await.unwrap() {
+        got.push(answer);
+    }
+    assert_eq!(got.iter().map(|a| a.sequence_number).collect::<Vec<_>>(), [0, 1, 2]);
+    use pb::detect_stream_response::Outcome;
+    assert!(matches!(&got[0].outcome, Some(Outcome::Result(_))));
+    assert!(matches!(&got[1].outcome, Some(Outcome::Error(e)) if e.code == "bad_image"), "{:?}", got[1].outcome);
+    let Some(Outcome::Result(last)) = &got[2].outcome else { panic!("{:?}", got[2].outcome) };
+    // Answered means stored.
+    let id = &last.change.as_ref().unwrap().id;
+    let (status, _) = server.get_json(&format!("/v1/sites/{SITE}/changes/{id}")).await;
+    assert_eq!(status, 200);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_models_detection_is_unavailable_and_health_says_so() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.inference.detector_model = String::new();
+    let server = TestServer::start(config).await;
+    register_references(&server).await;
+    let (status, body) = detect(&server, &runs(RunKind::Live)[0].1, json!({})).await;
+    assert_eq!(status, 503, "{body}");
+    assert!(body.to_string().contains("models not loaded"), "{body}");
+    let (status, ready) = server.get_json("/readyz").await;
+    assert_eq!(status, 503, "{ready}");
+    assert_eq!(ready["models"].as_array().unwrap().len(), 1);
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    use tonic_health::pb::health_check_response::ServingStatus;
+    for (service, expected) in [
+        ("", ServingStatus::NotServing),
+        ("changedet.v1.ChangeDetection", ServingStatus::NotServing),
+        ("changedet.v1.ReferenceMap", ServingStatus::Serving),
+    ] {
+        let reply = health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap();
+        assert_eq!(reply.into_inner().status, expected as i32, "{service:?}");
+    }
+    let unavailable = ChangeDetectionClient::new(channel)
+        .detect(pb::DetectRequest { site_id: SITE.into(), ..Default::default() })
+        .await
+        .unwrap_err();
+    assert_eq!(unavailable.code(), tonic::Code::Unavailable);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_model_is_refused_at_start_with_the_mismatch_named() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.inference.detector_model = "models/patch_descriptor.onnx".into();
+    let err = changedet::startup::Application::build(config).await.err().expect("the start is refused").to_string();
+    for needle in [
+        "inference.detector_model",
+        "changedet.kind is \"patch_descriptor\"",
+        "input \"live\" is missing",
+        "unexpected input \"image\"",
+    ] {
+        assert!(err.contains(needle), "{err:?} does not mention {needle:?}");
+    }
+    let mut config = data.config();
+    config.inference.descriptor_model = "models/missing.onnx".into();
+    let err = changedet::startup::Application::build(config).await.err().expect("the start is refused").to_string();
+    assert!(err.contains("inference.descriptor_model") && err.contains("cannot read the model file"), "{err}");
+}
+
+mod sqlite {
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn detects_stores_and_serves_results() {
+        super::detects_stores_and_serves_results(super::Backend::Sqlite).await
+    }
+}
+
+mod postgres {
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn detects_stores_and_serves_results() {
+        if crate::common::postgres_available().await {
+            super::detects_stores_and_serves_results(super::Backend::Postgres).await
+        }
+    }
+}
