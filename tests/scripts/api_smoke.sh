@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Drives the running binary with the real curl and the real grpcurl: list the
 # services by reflection, create a site, register references over both
-# protocols, ask for a pairing over both, and check that the answers agree.
+# protocols, ask for a pairing and a detection over both, and check that the answers agree.
 # Run by `make test` after `cargo test` (which builds target/debug/changedet).
 set -euo pipefail
 
@@ -87,6 +87,24 @@ far=$(curl -s -w '\n%{http_code}' -X POST "http://$http/v1/sites/smoke/pair" -H 
 check "curl far pose is 422" test "$(tail -1 <<<"$far")" = 422
 farg=$("$grpcurl" -plaintext -d '{"site_id":"smoke","pose":{"x":50,"y":0,"yaw":0}}' "$grpc" changedet.v1.ReferenceMap/Pair 2>&1 || true)
 check "grpcurl far pose is FailedPrecondition" grep -q 'FailedPrecondition' <<<"$farg"
+
+# Detection on the same frames: curl and grpcurl, then the stored change and its overlay.
+check "reflection lists changedet.v1.ChangeDetection" grep -qx 'changedet.v1.ChangeDetection' <<<"$services"
+live=$(curl -s -w '\n%{http_code}' "http://$http/v1/sites/smoke/detect" \
+  -F 'metadata={"pose":{"x":0.76,"y":0.02,"yaw":0.004},"captured_at":"2026-12-01T11:00:00Z","options":{"pairing":{"sequence_half_length":2}}};type=application/json' \
+  -F "image=@$work/f3.png;type=image/png")
+check "curl detection is 201" test "$(tail -1 <<<"$live")" = 201
+change_id=$(head -n -1 <<<"$live" | json 'd["id"]')
+check "curl detection pairs frame 3" test "$(head -n -1 <<<"$live" | json 'd["reference"]["index"]')" = 3
+check "curl overlay is a PNG" test "$(curl -s -o /dev/null -w '%{http_code} %{content_type}' "http://$http/v1/sites/smoke/changes/$change_id/overlay.png")" = "200 image/png"
+gchange=$("$grpcurl" -plaintext -d "{\"site_id\":\"smoke\",\"change_id\":\"$change_id\"}" "$grpc" changedet.v1.ChangeDetection/GetChange)
+check "grpcurl reads the stored change" grep -q "\"id\": \"$change_id\"" <<<"$gchange"
+gdetect=$("$grpcurl" -plaintext -d "{\"site_id\":\"smoke\",\"pose\":{\"x\":0.76,\"y\":0.02,\"yaw\":0.004},\"captured_at\":\"2026-12-01T11:00:01Z\",\"image\":\"$(base64 -w0 "$work/f3.png")\"}" \
+  "$grpc" changedet.v1.ChangeDetection/Detect)
+check "grpcurl detection answers with a mask" grep -q '"maskPng"' <<<"$gdetect"
+gfar=$("$grpcurl" -plaintext -d "{\"site_id\":\"smoke\",\"pose\":{\"x\":50,\"y\":0,\"yaw\":0},\"captured_at\":\"2026-12-01T11:00:01Z\",\"image\":\"$(base64 -w0 "$work/f3.png")\"}" \
+  "$grpc" changedet.v1.ChangeDetection/Detect 2>&1 || true)
+check "grpcurl detection far from every reference is FailedPrecondition" grep -q 'FailedPrecondition' <<<"$gfar"
 
 # Without ONNX Runtime the server refuses to start and says how to get it.
 missing=$(env -u ORT_DYLIB_PATH CHANGEDET__INFERENCE__ORT_DYLIB_PATH="$work/nowhere.so" CHANGEDET__SERVER__HTTP_ADDR=127.0.0.1:0 \
