@@ -59,9 +59,10 @@ test: deps lint ## Every test: lint, unit, integration (SQLite and PostgreSQL), 
 	$(CARGO) test --lib --bins --tests
 	bash tests/scripts/api_smoke.sh
 
-bench: $(ORT_LIB) ## Benchmarks: pairing index (criterion) and registration load against a running server
+bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion); registration and detection load
 	$(CARGO) bench --bench pairing
 	$(CARGO) bench --bench sim_render
+	$(CARGO) bench --bench pipeline
 	bash benches/registration_load.sh
 
 clean-deps: ## Remove the project-local tools

@@ -9,10 +9,13 @@
 pub mod config;
 pub mod domain;
 pub mod error;
+pub mod eval;
 pub mod grpc;
 pub mod http;
 pub mod index;
 pub mod inference;
+pub mod pipeline;
+pub mod preprocess;
 pub mod service;
 pub mod shutdown;
 pub mod sim;

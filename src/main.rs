@@ -1,5 +1,6 @@
 //! The `changedet` command line: `serve` runs the server, `sim` renders
-//! simulated data sets.
+//! simulated data sets, `preprocess` runs stages 0–2 over one for training,
+//! `eval` scores a running server on one.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -26,6 +27,10 @@ enum Command {
     },
     /// Render simulated sites with reference and live runs and exact ground truth.
     Sim(changedet::sim::SimArgs),
+    /// Run pairing, warping and attention over a simulator data set for training.
+    Preprocess(changedet::preprocess::PreprocessArgs),
+    /// Score detection against a data set's ground truth through a running server.
+    Eval(changedet::eval::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +38,8 @@ fn main() -> ExitCode {
     let result = match cli.command.unwrap_or(Command::Serve { config: None }) {
         Command::Serve { config } => serve(config),
         Command::Sim(args) => changedet::sim::run(&args),
+        Command::Preprocess(args) => changedet::preprocess::run(&args),
+        Command::Eval(args) => changedet::eval::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -384,3 +384,90 @@ mod postgres {
         }
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn preprocess_writes_what_the_service_computes() {
+    let out = tempfile::tempdir().unwrap();
+    let args = changedet::preprocess::PreprocessArgs {
+        data: dataset().1.root.clone(),
+        out: out.path().to_path_buf(),
+        domains: vec![Domain::Office],
+        sequence_half_length: Some(1),
+        config: None,
+        overwrite: false,
+    };
+    let run_args = args.clone();
+    tokio::task::spawn_blocking(move || changedet::preprocess::run(&run_args)).await.unwrap().unwrap();
+    let manifest: Value = serde_json::from_slice(&std::fs::read(out.path().join("preprocess.json")).unwrap()).unwrap();
+    let frames = manifest["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), runs(RunKind::Live).len(), "{manifest}");
+    let read = |rel: &Value| image::open(out.path().join(rel.as_str().unwrap())).unwrap();
+    let first = &frames[0];
+    assert_eq!((read(&first["warped"]).width(), read(&first["warped"]).height()), (640, 480));
+    assert_eq!((read(&first["uncertainty"]).width(), read(&first["uncertainty"]).height()), (640, 480));
+    let preprocessed = read(&first["attention_inliers"]).into_luma8();
+    assert_eq!(preprocessed.dimensions(), (40, 30));
+    // A second run into the same folder is refused unless asked to replace it.
+    let again = tokio::task::spawn_blocking(move || changedet::preprocess::run(&args)).await.unwrap();
+    assert!(again.unwrap_err().to_string().contains("--overwrite"));
+
+    // The service computes the same attention for the same frame and T.
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let frame = runs(RunKind::Live)
+        .into_iter()
+        .find(|(run, f)| *run == first["run"] && f.index as u64 == first["index"])
+        .unwrap()
+        .1;
+    let options = json!({"polarity": "inliers", "return_attention": true, "pairing": {"sequence_half_length": 1}});
+    let (status, body) = detect(&server, &frame, options).await;
+    assert_eq!(status, 201, "{body}");
+    assert_eq!(body["reference"]["index"], first["reference"][1]);
+    let served: Vec<u8> =
+        body["attention"]["cells"].as_array().unwrap().iter().map(|c| c.as_u64().unwrap() as u8 * 255).collect();
+    assert_eq!(served, preprocessed.into_raw());
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_scores_every_live_frame_against_the_ground_truth() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    let out = tempfile::tempdir().unwrap();
+    let args = changedet::eval::EvalArgs {
+        data: dataset().1.root.clone(),
+        grpc: format!("http://{}", server.grpc_addr),
+        domains: vec![Domain::Office],
+        out: out.path().to_path_buf(),
+        label: "check".into(),
+        site_prefix: "eval".into(),
+        no_warp: false,
+        no_attention: false,
+        no_uncertainty: false,
+        polarity: None,
+        sequence_half_length: Some(1),
+        threshold: None,
+        max_frames: None,
+    };
+    let first = args.clone();
+    tokio::task::spawn_blocking(move || changedet::eval::run(&first)).await.unwrap().unwrap();
+    let report: Value = serde_json::from_slice(&std::fs::read(out.path().join("check.json")).unwrap()).unwrap();
+    let live = runs(RunKind::Live);
+    let office = &report["domains"]["office"];
+    assert_eq!(office["frames"].as_u64().unwrap() + office["skipped"].as_u64().unwrap(), live.len() as u64);
+    // Every ground-truth pixel of a scored frame is either found or missed.
+    for frame in report["frames"].as_array().unwrap() {
+        let (_, entry) = live.iter().find(|(run, f)| *run == frame["run"] && f.index as u64 == frame["index"]).unwrap();
+        let truth = ground_truth(entry).pixels().filter(|p| p[0] > 127).count() as u64;
+        let counts = &frame["counts"];
+        assert_eq!(counts["tp"].as_u64().unwrap() + counts["fn_"].as_u64().unwrap(), truth);
+    }
+    assert!(std::fs::read_to_string(out.path().join("check.md")).unwrap().contains("| office |"));
+    // A second run reuses the registered site.
+    let (_, site) = server.get_json("/v1/sites/eval-office").await;
+    let registered = site["reference_count"].as_u64().unwrap();
+    tokio::task::spawn_blocking(move || changedet::eval::run(&args)).await.unwrap().unwrap();
+    assert_eq!(server.get_json("/v1/sites/eval-office").await.1["reference_count"].as_u64().unwrap(), registered);
+    server.stop().await;
+}

@@ -7,12 +7,12 @@ use std::time::Instant;
 use bytes::Bytes;
 use uuid::Uuid;
 
-use super::pipeline::{Settings, Timings, detect, prepare};
 use super::png::{mask_png, unit_png};
 use super::references::{parse_pose, parse_time};
 use super::{Caller, PairingOverrides, Service, decode_image};
 use crate::domain::{Detection, Invalid, ModelVersion, PairedFrame, SiteId, StageSwitches};
 use crate::error::{Error, Result};
+use crate::pipeline::{Settings, Timings, detect, prepare};
 use crate::vision::DescriptorGrid;
 use crate::vision::attention::Polarity;
 
@@ -85,6 +85,14 @@ pub struct DetectionOutcome {
     pub attention: Option<AttentionGrid>,
 }
 
+/// What the store holds for a frame of the reference sequence.
+enum StoredFrame {
+    /// Its descriptors, computed at registration.
+    Descriptors(Bytes),
+    /// Only its image (registered while no descriptor model was configured).
+    Image(Bytes),
+}
+
 fn validate(options: &DetectOptions) -> Result<()> {
     if let Some(t) = options.threshold
         && !(t > 0.0 && t < 1.0)
@@ -129,8 +137,8 @@ impl Service {
         let mut sequence_blobs = Vec::with_capacity(paired.sequence.len());
         for frame in &paired.sequence {
             sequence_blobs.push(match &frame.reference.descriptor_key {
-                Some(key) => (true, blobs.get(key).await.map_err(Error::Internal)?),
-                None => (false, blobs.get(&frame.reference.blob_key).await.map_err(Error::Internal)?),
+                Some(key) => StoredFrame::Descriptors(blobs.get(key).await.map_err(Error::Internal)?),
+                None => StoredFrame::Image(blobs.get(&frame.reference.blob_key).await.map_err(Error::Internal)?),
             });
         }
         timings.since("load", load_start);
@@ -166,11 +174,10 @@ impl Service {
                 let sequence = timings.time("reference_descriptors", || {
                     sequence_blobs
                         .iter()
-                        .map(|(is_grid, bytes)| {
-                            if *is_grid {
-                                DescriptorGrid::decode(bytes)
-                                    .ok_or_else(|| Error::internal(anyhow::anyhow!("stored descriptors are corrupt")))
-                            } else {
+                        .map(|stored| match stored {
+                            StoredFrame::Descriptors(bytes) => DescriptorGrid::decode(bytes)
+                                .ok_or_else(|| Error::internal(anyhow::anyhow!("stored descriptors are corrupt"))),
+                            StoredFrame::Image(bytes) => {
                                 let (_, rgb) = decode_image(bytes, &limits)?;
                                 descriptor.describe(&rgb).map_err(internal)
                             }

@@ -10,7 +10,6 @@ mod changes;
 mod detect;
 mod image_check;
 mod pairing;
-mod pipeline;
 mod png;
 mod references;
 mod site_indexes;

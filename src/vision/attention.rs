@@ -101,13 +101,21 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
     if n == 0 || m == 0 {
         return Vec::new();
     }
-    // Column-major d×n and d×m; similarity = Aᵀ·B (n×m).
-    let am = DMatrix::from_fn(d, n, |r, c| a.cell(c)[r]);
-    let bm = DMatrix::from_fn(d, m, |r, c| b.cell(c)[r]);
+    // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous.
+    let am = DMatrix::from_column_slice(d, n, a.as_slice());
+    let bm = DMatrix::from_column_slice(d, m, b.as_slice());
     let sim = am.tr_mul(&bm);
-    let best_in_b: Vec<usize> = (0..n).map(|i| argmax((0..m).map(|j| sim[(i, j)]))).collect();
-    let best_in_a: Vec<usize> = (0..m).map(|j| argmax(sim.column(j).iter().copied())).collect();
-    best_in_b.iter().enumerate().filter(|&(i, &j)| best_in_a[j] == i).map(|(i, &j)| (i, j)).collect()
+    let mut best_in_b = vec![(0usize, f32::NEG_INFINITY); n];
+    let mut best_in_a = vec![0usize; m];
+    for (j, column) in sim.as_slice().chunks_exact(n).enumerate() {
+        best_in_a[j] = argmax(column.iter().copied());
+        for (best, &v) in best_in_b.iter_mut().zip(column) {
+            if v > best.1 {
+                *best = (j, v);
+            }
+        }
+    }
+    best_in_b.iter().enumerate().filter(|&(i, &(j, _))| best_in_a[j] == i).map(|(i, &(j, _))| (i, j)).collect()
 }
 
 /// Index of the largest value (the first one on ties).

@@ -84,6 +84,11 @@ impl DescriptorGrid {
         self.len() == 0
     }
 
+    /// All values, cell-major.
+    pub fn as_slice(&self) -> &[f32] {
+        &self.data
+    }
+
     /// The descriptor of cell `index` (row-major).
     pub fn cell(&self, index: usize) -> &[f32] {
         &self.data[index * self.dim..(index + 1) * self.dim]

@@ -109,6 +109,8 @@ impl TestData {
         config.server.http_addr = "127.0.0.1:0".parse().unwrap();
         config.server.grpc_addr = "127.0.0.1:0".parse().unwrap();
         config.server.shutdown_grace_s = 5;
+        // Detection in a debug build on a loaded 2-core machine can take seconds.
+        config.server.request_timeout_s = 300;
         config.storage.database_url = self.database_url.clone();
         config.storage.blob_dir = self.blob_dir();
         config.storage.max_connections = 4;

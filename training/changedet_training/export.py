@@ -133,13 +133,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--polarity", default="none", help="attention polarity the detector was trained with")
     p.add_argument("--metrics", type=Path, help="JSON file of metrics to embed as changedet.metrics")
     p.add_argument("--training", default=None, help="text for changedet.training (default: from checkpoint)")
+    p.add_argument(
+        "--threshold", type=float, help="changedet.threshold (default: the validation threshold in --metrics, if any)"
+    )
     args = p.parse_args(argv)
 
     model = PatchDescriptor() if args.kind == "descriptor" else DETECTORS[args.arch]()
     info = _load_weights(model, args.checkpoint)
     extra = {"changedet.training": args.training or json.dumps(info, sort_keys=True)}
+    threshold = args.threshold
     if args.metrics:
-        extra["changedet.metrics"] = json.dumps(json.loads(args.metrics.read_text()), sort_keys=True)
+        metrics = json.loads(args.metrics.read_text())
+        extra["changedet.metrics"] = json.dumps(metrics, sort_keys=True)
+        threshold = threshold if threshold is not None else metrics.get("val", {}).get("threshold")
+    if threshold is not None and args.kind == "detector":
+        if not 0 < threshold < 1:
+            raise SystemExit(f"--threshold must be in (0, 1), got {threshold}")
+        extra["changedet.threshold"] = str(threshold)
     if args.kind == "descriptor":
         inputs = export_descriptor(model, args.out, extra)
     else:

@@ -1,14 +1,20 @@
 """Training of the change detector (CSCDNet or its light variant) with pixel-wise cross-entropy.
 
 As in CSCDNet: 2-class softmax cross-entropy per pixel, Adam at 1e-4. Seeded; the run directory holds a
-resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json`` (pixel precision/recall/F1 at 0.5
-on the validation runs).
+resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel precision/recall/F1 on the
+validation run at 0.5 and at the threshold that maximises F1 there (the threshold the export records as
+``changedet.threshold``; test sites never choose it).
 
-Only the development data source exists so far (``--warp gt-flow``: ground-truth flow warping,
-attention = ones; see ``data/detector.py``). A model trained this way is labelled so in its metadata.
+Two data sources:
 
-    python -m changedet_training.train_detector --data ../data/training/sim-small --arch cscdnet-lite \
-        --warp gt-flow --run ../data/training/checkpoints/detector-lite-dev --steps 120
+- ``--warp pipeline --preprocessed DIR --polarity P``: the output of ``changedet preprocess`` (the service's
+  own warping and attention, ``data/preprocessed.py``); ``--polarity none`` trains the baseline without
+  attention (attention = ones). This is what the shipped detector is trained on.
+- ``--warp gt-flow --data DIR``: the development source (ground-truth flow warping, attention = ones;
+  ``data/detector.py``), labelled so in the model's metadata.
+
+    python -m changedet_training.train_detector --warp pipeline --preprocessed ../data/training/pre-flooring \
+        --polarity inliers --domains flooring --arch cscdnet-lite --run ../data/training/checkpoints/det --steps 1500
 """
 
 from __future__ import annotations
@@ -21,7 +27,8 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from .data.detector import collate, gt_flow_samples
+from .data import detector as gt_flow
+from .data import preprocessed
 from .data.sim import Dataset
 from .export import DETECTORS
 from .runs import (
@@ -36,40 +43,42 @@ from .runs import (
 )
 
 DEV_LABEL = "development: GT-flow warping, attention=ones"
+THRESHOLDS = [round(0.05 * i, 2) for i in range(1, 20)]
 
 
-def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, threshold: float = 0.5) -> dict[str, float]:
-    tp = fp = fn = 0
+def _prf(tp: int, fp: int, fn: int) -> dict[str, float]:
+    precision = tp / max(tp + fp, 1)
+    recall = tp / max(tp + fn, 1)
+    return {"precision": precision, "recall": recall, "f1": 2 * precision * recall / max(precision + recall, 1e-12)}
+
+
+def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate) -> dict:
+    """Pooled pixel precision/recall/F1 at 0.5 and at the F1-maximising threshold of ``THRESHOLDS``."""
+    counts = {t: [0, 0, 0] for t in THRESHOLDS}
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
             live, ref, att, mask = collate(samples[i : i + batch])
-            pred = model(live, ref, att)[:, 0] >= threshold
+            prob = model(live, ref, att)[:, 0]
             truth = mask.bool()
-            tp += int((pred & truth).sum())
-            fp += int((pred & ~truth).sum())
-            fn += int((~pred & truth).sum())
+            for t, c in counts.items():
+                pred = prob >= t
+                c[0] += int((pred & truth).sum())
+                c[1] += int((pred & ~truth).sum())
+                c[2] += int((~pred & truth).sum())
     model.train()
-    precision = tp / max(tp + fp, 1)
-    recall = tp / max(tp + fn, 1)
-    return {
-        "precision": precision,
-        "recall": recall,
-        "f1": 2 * precision * recall / max(precision + recall, 1e-12),
-        "frames": len(samples),
-    }
+    scores = {t: _prf(*c) for t, c in counts.items()}
+    best = max(THRESHOLDS, key=lambda t: scores[t]["f1"])
+    return {**scores[0.5], "threshold": best, "at_threshold": scores[best], "frames": len(samples)}
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--data", type=Path, help="simulator data set (for --warp gt-flow)")
+    p.add_argument("--preprocessed", type=Path, help="changedet preprocess output (for --warp pipeline)")
+    p.add_argument("--polarity", choices=preprocessed.POLARITIES, default="none", help="attention (pipeline only)")
     p.add_argument("--arch", choices=sorted(DETECTORS), default="cscdnet-lite")
-    p.add_argument(
-        "--warp",
-        choices=["gt-flow"],
-        required=True,
-        help="data source; gt-flow is the development source (no changedet preprocess yet)",
-    )
+    p.add_argument("--warp", choices=["gt-flow", "pipeline"], required=True, help="data source (see above)")
     p.add_argument("--domains", default="flooring,store,office,hallway")
     p.add_argument("--val-run", default="live01", help="live run held out for validation in every domain")
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
@@ -80,21 +89,42 @@ def main(argv: list[str] | None = None) -> None:
     log = setup_log(args.run)
     model = DETECTORS[args.arch]()
     cfg = model.config
-    dataset = Dataset.load(args.data)
     domains = args.domains.split(",")
-    live_runs = {r.id for d in domains for r in dataset.domains[d].runs_of("live")}
-    train = gt_flow_samples(dataset, domains, live_runs - {args.val_run}, cfg.input_size, cfg.attention_grid)
-    val = gt_flow_samples(dataset, domains, {args.val_run}, cfg.input_size, cfg.attention_grid)
+    if args.warp == "pipeline":
+        if args.preprocessed is None:
+            p.error("--warp pipeline needs --preprocessed")
+        samples, manifest = preprocessed.load_samples(
+            args.preprocessed, domains, args.polarity, cfg.input_size, cfg.attention_grid
+        )
+        train = [s for s in samples if s.run != args.val_run]
+        val = [s for s in samples if s.run == args.val_run]
+        collate = preprocessed.collate
+        data, data_seed = manifest["dataset"], manifest["dataset_seed"]
+        label = f"pipeline: changedet preprocess (T={manifest['sequence_half_length']}), attention {args.polarity}"
+        polarity = args.polarity
+    else:
+        if args.data is None:
+            p.error("--warp gt-flow needs --data")
+        dataset = Dataset.load(args.data)
+        live_runs = {r.id for d in domains for r in dataset.domains[d].runs_of("live")}
+        grid = cfg.attention_grid
+        train = gt_flow.gt_flow_samples(dataset, domains, live_runs - {args.val_run}, cfg.input_size, grid)
+        val = gt_flow.gt_flow_samples(dataset, domains, {args.val_run}, cfg.input_size, grid)
+        collate = gt_flow.collate
+        data, data_seed, label, polarity = str(args.data), dataset.seed, DEV_LABEL, "none"
+    if not train or not val:
+        p.error(f"no training or validation frames (val run {args.val_run!r}): {len(train)} / {len(val)}")
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     info = {
         "arch": cfg.arch,
-        "data": str(args.data),
-        "data_seed": dataset.seed,
+        "data": data,
+        "data_seed": data_seed,
         "domains": domains,
         "val_run": args.val_run,
         "seed": args.seed,
         "warp": args.warp,
-        "label": DEV_LABEL,
+        "polarity": polarity,
+        "label": label,
     }
     step = 0
     ckpt = args.run / "last.pt"
@@ -123,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
             break
     bar.close()
     if step >= args.steps:
-        metrics = {"val": pixel_metrics(model, val, args.batch), "steps": step}
+        metrics = {"val": pixel_metrics(model, val, args.batch, collate), "steps": step}
         write_json(args.run / "metrics.json", metrics)
         log.info("done at step %d: %s", step, metrics)
 

@@ -67,3 +67,65 @@ def test_detector_training_runs_resumes_and_reports_metrics(tiny_dataset, tmp_pa
     assert "resumed at step 1" in (run / "train.log").read_text()
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["steps"] == 2 and metrics["val"]["frames"] == 1
+
+
+def fake_preprocess(dataset_root, out):
+    """A ``changedet preprocess`` output for the tiny data set: the warped reference is the live frame itself,
+    the inlier grid is the top half of the cells (the unexplained grid its complement)."""
+    import numpy as np
+    from PIL import Image
+
+    ds = Dataset.load(dataset_root)
+    records = []
+    for run in ds.domains["flooring"].runs_of("live"):
+        for f in run.frames:
+            rel = f"flooring/{run.id}/{f.index:06d}"
+            (out / rel).mkdir(parents=True)
+            Image.fromarray(f.rgb()).save(out / rel / "warped.png")
+            Image.fromarray(np.zeros(f.rgb().shape[:2], np.uint8)).save(out / rel / "uncertainty.png")
+            inliers = np.zeros((30, 40), np.uint8)
+            inliers[:15] = 255
+            Image.fromarray(inliers).save(out / rel / "attention_inliers.png")
+            Image.fromarray(255 - inliers).save(out / rel / "attention_unexplained.png")
+            records.append(
+                {
+                    "domain": "flooring",
+                    "run": run.id,
+                    "index": f.index,
+                    "reference": ["ref00", 0],
+                    "sequence_len": 1,
+                    **{k: f"{rel}/{k}.png" for k in ("warped", "uncertainty")},
+                    **{f"attention_{p}": f"{rel}/attention_{p}.png" for p in ("inliers", "unexplained")},
+                }
+            )
+    manifest = {
+        "format_version": 1,
+        "dataset": str(dataset_root),
+        "dataset_seed": 7,
+        "working_size": [192, 128],
+        "sequence_half_length": 0,
+        "descriptor_sha256": "test",
+        "frames": records,
+        "unpaired": {},
+    }
+    (out / "preprocess.json").write_text(json.dumps(manifest))
+
+
+def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validation(tiny_dataset, tmp_path):
+    from changedet_training.data import preprocessed
+
+    pre = tmp_path / "pre"
+    fake_preprocess(tiny_dataset, pre)
+    samples, _ = preprocessed.load_samples(pre, ["flooring"], "inliers", (128, 192), (30, 40))
+    assert len(samples) == 3 and float(samples[0].attention[0, :15].min()) == 1.0
+    assert float(samples[0].attention[0, 15:].max()) == 0.0
+    baseline, _ = preprocessed.load_samples(pre, ["flooring"], "none", (128, 192), (30, 40))
+    assert all(bool((s.attention == 1).all()) for s in baseline)
+    run = tmp_path / "det"
+    args = ["--warp", "pipeline", "--preprocessed", str(pre), "--polarity", "unexplained", "--domains", "flooring"]
+    train_detector.main(args + ["--run", str(run), "--batch", "1", "--steps", "2", "--val-run", "live01"])
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["val"]["frames"] == 1
+    assert metrics["val"]["threshold"] in train_detector.THRESHOLDS
+    info = torch.load(run / "last.pt", weights_only=False)["extra"]
+    assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")

@@ -1,6 +1,6 @@
 //! Stages 1–4 of detection on decoded frames (DESIGN §2): synchronous, run on
-//! the blocking pool. The stages are composed here, once, so that the service
-//! and `changedet preprocess` compute exactly the same thing.
+//! the service's blocking pool. The stages are composed here, once, so that
+//! the service and `changedet preprocess` compute exactly the same thing.
 //!
 //! Everything runs at the descriptor model's input size (the *working size*,
 //! 640×480 for the shipped model); the change detector's input is resized from
@@ -48,8 +48,19 @@ pub struct Prepared {
     pub warped: RgbImage,
     /// Alignment uncertainty in `[0, 1]`, working size (zeros without warping).
     pub uncertainty: GrayImage,
-    /// Attention over the descriptor grid.
+    /// Attention over the descriptor grid, in the requested polarity.
     pub attention: Mask,
+    /// Live descriptors.
+    pub live_grid: DescriptorGrid,
+    /// Matches of the sequence frames that took part (empty when attention is off).
+    pub matches: Vec<ReferenceMatch>,
+}
+
+impl Prepared {
+    /// The attention mask in another polarity, from the same matches.
+    pub fn attention_with(&self, polarity: Polarity) -> Mask {
+        combine(&self.live_grid, &self.matches, polarity)
+    }
 }
 
 /// What the whole pipeline produces.
@@ -130,7 +141,7 @@ pub fn prepare(
     } else {
         (reference, GrayImage::new(w, h, 0.0))
     };
-    Ok(Prepared { live, warped, uncertainty, attention })
+    Ok(Prepared { live, warped, uncertainty, attention, live_grid, matches })
 }
 
 /// Stages 3 and 4: the change detector and post-processing, at the live frame's `size`.

@@ -1,0 +1,91 @@
+"""Training samples from ``changedet preprocess``: what the service computes, read back from disk.
+
+``preprocess.json`` (written by ``src/preprocess.rs``) lists every paired live frame with the files of its
+warped reference, uncertainty and attention grid in both polarities; the live frame and its ground-truth
+mask stay in the simulator data set the manifest names. Images are stored as uint8 and converted per batch,
+so a few thousand samples fit in memory.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.nn import functional as F
+
+from .sim import Dataset
+
+FORMAT_VERSION = 1
+POLARITIES = ("inliers", "unexplained", "none")
+
+
+@dataclass
+class StoredSample:
+    live: torch.Tensor  # [3,H,W] uint8, model input size
+    reference: torch.Tensor  # [3,H,W] uint8, warped, model input size
+    attention: torch.Tensor  # [1,h,w] float 0/1
+    mask: torch.Tensor  # [H,W] int64, 1 = changed
+    run: str
+    domain: str
+
+
+def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float()
+    out = F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0]
+    return out.round().clamp(0, 255).to(torch.uint8)
+
+
+def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    t = torch.from_numpy(mask.astype(np.float32))[None, None]
+    return F.interpolate(t, size=size, mode="nearest")[0, 0].long()
+
+
+def load_samples(
+    root: Path, domains: list[str], polarity: str, size: tuple[int, int], attention_grid: tuple[int, int]
+) -> tuple[list[StoredSample], dict]:
+    """Every preprocessed frame of ``domains``, resized to the model's ``size`` (height, width); attention in
+    ``polarity`` (``none`` gives all ones, the baseline without attention)."""
+    if polarity not in POLARITIES:
+        raise ValueError(f"polarity must be one of {POLARITIES}, got {polarity!r}")
+    manifest = json.loads((root / "preprocess.json").read_text())
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{root}: preprocess format {manifest.get('format_version')!r}, this reader knows 1")
+    dataset = Dataset.load(manifest["dataset"])
+    frames = {(f.domain, f.run, f.index): f for d in dataset.domains.values() for r in d.runs for f in r.frames}
+    samples = []
+    for rec in manifest["frames"]:
+        if rec["domain"] not in domains:
+            continue
+        frame = frames[(rec["domain"], rec["run"], rec["index"])]
+        warped = np.asarray(Image.open(root / rec["warped"]).convert("RGB"))
+        if polarity == "none":
+            attention = torch.ones(1, *attention_grid)
+        else:
+            grid = np.asarray(Image.open(root / rec[f"attention_{polarity}"]).convert("L")) > 127
+            if grid.shape != attention_grid:
+                raise ValueError(f"{rec[f'attention_{polarity}']}: grid {grid.shape}, the model takes {attention_grid}")
+            attention = torch.from_numpy(grid.astype(np.float32))[None]
+        samples.append(
+            StoredSample(
+                live=_resize_rgb(frame.rgb(), size),
+                reference=_resize_rgb(warped, size),
+                attention=attention,
+                mask=_resize_mask(frame.mask(), size),
+                run=rec["run"],
+                domain=rec["domain"],
+            )
+        )
+    return samples, manifest
+
+
+def collate(samples: list[StoredSample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    return (
+        torch.stack([s.live for s in samples]).float() / 255.0,
+        torch.stack([s.reference for s in samples]).float() / 255.0,
+        torch.stack([s.attention for s in samples]),
+        torch.stack([s.mask for s in samples]),
+    )
