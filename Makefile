@@ -59,7 +59,7 @@ test: deps lint ## Every test: lint, unit, integration (SQLite and PostgreSQL), 
 	$(CARGO) test --lib --bins --tests
 	bash tests/scripts/api_smoke.sh
 
-bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion); registration and detection load
+bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion); registration load
 	$(CARGO) bench --bench pairing
 	$(CARGO) bench --bench sim_render
 	$(CARGO) bench --bench pipeline
@@ -72,11 +72,13 @@ clean-deps: ## Remove the project-local tools
 # PyTorch and friends go into the git-ignored .venv/ at the repo root; `make test` never needs them.
 VENV        := $(CURDIR)/.venv
 VPY         := $(VENV)/bin/python
-SIM         ?= $(CARGO) run --quiet --release --bin changedet -- sim
+CHANGEDET   ?= $(CARGO) run --quiet --release --bin changedet --
+SIM         ?= $(CHANGEDET) sim
 MODEL_DATA  ?= $(CURDIR)/data/training
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
-.PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector
+.PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
+	train-detector-baseline train-detector-dev eval export-descriptor export-detector
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -106,13 +108,42 @@ eval-descriptor: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## MNN precision/r
 	cd training && $(VPY) -m changedet_training.eval_descriptor --data $(MODEL_DATA)/sim-small \
 	  --domains office,hallway,flooring,store --checkpoint $(CKPT)/descriptor/last.pt --out $(CKPT)/descriptor/eval.json
 
-train-detector: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
+# The detector's training data: the paper-scale simulator set (seed 11) through the service's own
+# pairing, warping and attention; the evaluation set has other sites (seed 21).
+$(MODEL_DATA)/sim-paper/manifest.json:
+	$(SIM) --preset paper --out $(MODEL_DATA)/sim-paper --seed 11
+
+$(MODEL_DATA)/sim-test/manifest.json:
+	$(SIM) --preset paper --out $(MODEL_DATA)/sim-test --seed 21 --live-runs 2 --live-frames 30
+
+$(MODEL_DATA)/pre-paper/preprocess.json: $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
+	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-paper --domains flooring,store --overwrite
+
+DETECTOR_TRAIN = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline \
+	--preprocessed $(MODEL_DATA)/pre-paper --domains flooring --arch cscdnet-lite --steps 450 --batch 4 \
+	--val-run live07 --threads 1
+
+train-detector: $(VPY) $(MODEL_DATA)/pre-paper/preprocess.json ## The default detector: flooring, attention `unexplained` (resumable)
+	$(DETECTOR_TRAIN) --polarity unexplained --run $(CKPT)/det-flooring-unexplained
+
+train-detector-baseline: $(VPY) $(MODEL_DATA)/pre-paper/preprocess.json ## The baseline: same data, seed and steps, attention = ones
+	$(DETECTOR_TRAIN) --polarity none --run $(CKPT)/det-flooring-none
+
+train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
 	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
 	  --warp gt-flow --run $(CKPT)/detector-lite-dev --steps 120 --batch 2
 
-export: $(VPY) eval-descriptor ## Write models/*.onnx from the checkpoints (re-evaluates the descriptor; parity-checked)
+eval: $(MODEL_DATA)/sim-test/manifest.json $(ORT_LIB) ## changedet eval of the shipped detector on unseen sites (docs/results.md)
+	$(CARGO) build --release --bin changedet
+	scripts/eval.sh --data $(MODEL_DATA)/sim-test --out $(MODEL_DATA)/eval --label proposed
+
+export: export-descriptor export-detector ## Write models/*.onnx from the checkpoints (parity-checked)
+
+export-descriptor: $(VPY) eval-descriptor ## models/patch_descriptor.onnx (re-evaluates the descriptor first)
 	cd training && $(VPY) -m changedet_training.export descriptor --checkpoint $(CKPT)/descriptor/last.pt \
 	  --out ../models/patch_descriptor.onnx --metrics $(CKPT)/descriptor/eval.json
-	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity none \
-	  --checkpoint $(CKPT)/detector-lite-dev/last.pt --metrics $(CKPT)/detector-lite-dev/metrics.json \
+
+export-detector: $(VPY) ## models/change_detector.onnx from `make train-detector` (threshold from its validation)
+	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity unexplained \
+	  --checkpoint $(CKPT)/det-flooring-unexplained/last.pt --metrics $(CKPT)/det-flooring-unexplained/metrics.json \
 	  --out ../models/change_detector.onnx
