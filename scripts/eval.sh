@@ -10,7 +10,11 @@
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 bin=${CHANGEDET_BIN:-$root/target/release/changedet}
-work=$(mktemp -d)
+# EVAL_WORK keeps the server's database and blobs between calls, so the references are registered once
+# for several models (the descriptor model must stay the same).
+work=${EVAL_WORK:-$(mktemp -d)}
+keep=${EVAL_WORK:+yes}
+mkdir -p "$work"
 http_port=${EVAL_HTTP_PORT:-18080}
 grpc_port=${EVAL_GRPC_PORT:-15051}
 export CHANGEDET__STORAGE__DATABASE_URL="sqlite://$work/db.sqlite"
@@ -22,7 +26,7 @@ export CHANGEDET__LOG__FILTER=warn
 [ -n "${DETECTOR:-}" ] && export CHANGEDET__INFERENCE__DETECTOR_MODEL="$DETECTOR"
 "$bin" serve >"$work/server.log" 2>&1 &
 pid=$!
-trap 'kill $pid 2>/dev/null; wait $pid 2>/dev/null; rm -rf "$work"' EXIT
+trap 'kill $pid 2>/dev/null; wait $pid 2>/dev/null; [ -n "$keep" ] || rm -rf "$work"' EXIT
 for _ in $(seq 1 120); do
   curl -sf "http://127.0.0.1:$http_port/readyz" -o /dev/null && break
   kill -0 $pid 2>/dev/null || { cat "$work/server.log"; exit 1; }
