@@ -149,8 +149,11 @@ pub fn ransac<M: Model>(matches: &[Correspondence], config: &RansacConfig) -> Re
         let Some(model) = M::fit(&sample) else { continue };
         let (mask, n, cost) = score(&model, matches, t);
         // Noisy minimal samples of good matches often score a little worse than the best so far; local
-        // optimisation of those near-best candidates too finds the right basin far more reliably.
-        if best.as_ref().is_none_or(|b| cost < b.3 || 5 * n >= 4 * b.2) {
+        // optimisation of those near-best candidates too finds the right basin far more reliably. Only
+        // candidates with a usable inlier count qualify: where no model has consensus (a reference that
+        // does not overlap the live view), every sample is "near" the poor best and optimising them all
+        // multiplied the cost of a hopeless search several times over.
+        if best.as_ref().is_none_or(|b| cost < b.3 || (n >= needed && 5 * n >= 4 * b.2)) {
             let improved = local_optimisation(matches, t, (model, mask, n, cost));
             if best.as_ref().is_none_or(|b| improved.3 < b.3) {
                 budget = required_iterations(improved.2 as f64 / matches.len() as f64, s, config.confidence);
