@@ -141,15 +141,14 @@ fn write_gray(path: &Path, width: usize, height: usize, pixels: Vec<u8>) -> Resu
 }
 
 fn write_mask(path: &Path, mask: &Mask) -> Result<()> {
-    write_gray(path, mask.width(), mask.height(), mask.data().iter().map(|&b| if b { 255 } else { 0 }).collect())
+    write_gray(path, mask.width(), mask.height(), mask.to_gray8())
 }
 
 fn write_outputs(dir: &Path, prepared: &Prepared) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (w, h) = (prepared.warped.width(), prepared.warped.height());
     crate::sim::dataset::write_rgb(&dir.join("warped.png"), w as u32, h as u32, prepared.warped.to_rgb8())?;
-    let u = prepared.uncertainty.data().iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    write_gray(&dir.join("uncertainty.png"), w, h, u)?;
+    write_gray(&dir.join("uncertainty.png"), w, h, prepared.uncertainty.to_unit8())?;
     write_mask(&dir.join("attention_inliers.png"), &prepared.attention_with(Polarity::Inliers))?;
     write_mask(&dir.join("attention_unexplained.png"), &prepared.attention_with(Polarity::Unexplained))
 }

@@ -189,11 +189,8 @@ impl ChangeDetection for ChangeDetectionApi {
                 .into());
             }
         };
-        let data = self.service.change_image(&Caller::anonymous(), &m.site_id, &m.change_id, which).await?;
-        let content_type = match image::guess_format(&data) {
-            Ok(image::ImageFormat::Jpeg) => "image/jpeg",
-            _ => "image/png",
-        };
+        let (data, content_type) =
+            self.service.change_image(&Caller::anonymous(), &m.site_id, &m.change_id, which).await?;
         Ok(Response::new(pb::ChangeImage { content_type: content_type.to_owned(), data: data.to_vec() }))
     }
 }

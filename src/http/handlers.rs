@@ -232,10 +232,6 @@ pub async fn change_image(
             )));
         }
     };
-    let bytes = app.service.change_image(&Caller::anonymous(), &site_id, &change_id, which).await?;
-    let content_type = match image::guess_format(&bytes) {
-        Ok(image::ImageFormat::Jpeg) => "image/jpeg",
-        _ => "image/png",
-    };
+    let (bytes, content_type) = app.service.change_image(&Caller::anonymous(), &site_id, &change_id, which).await?;
     Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }

@@ -39,8 +39,23 @@ impl Service {
             .ok_or_else(|| Error::NotFound(format!("change {id} in site {site}")))
     }
 
-    /// One of a change's images, PNG (the live frame in its own encoding).
-    pub async fn change_image(&self, caller: &Caller, site: &str, id: &str, which: ChangeImage) -> Result<Bytes> {
+    /// One of a change's images and its content type: PNG, except the live frame, in its own encoding.
+    pub async fn change_image(
+        &self,
+        caller: &Caller,
+        site: &str,
+        id: &str,
+        which: ChangeImage,
+    ) -> Result<(Bytes, &'static str)> {
+        let bytes = self.change_image_bytes(caller, site, id, which).await?;
+        let content_type = match image::guess_format(&bytes) {
+            Ok(image::ImageFormat::Jpeg) => "image/jpeg",
+            _ => "image/png",
+        };
+        Ok((bytes, content_type))
+    }
+
+    async fn change_image_bytes(&self, caller: &Caller, site: &str, id: &str, which: ChangeImage) -> Result<Bytes> {
         let detection = self.get_change(caller, site, id).await?;
         let blobs = &self.inner.storage.blobs;
         let get = |key: String| async move { blobs.get(&key).await.map_err(Error::Internal) };

@@ -22,12 +22,12 @@ fn gray(width: usize, height: usize, pixels: Vec<u8>) -> Result<Bytes> {
 
 /// 8-bit mask: 255 where a change region is, 0 elsewhere.
 pub fn mask_png(mask: &Mask) -> Result<Bytes> {
-    gray(mask.width(), mask.height(), mask.data().iter().map(|&m| if m { 255 } else { 0 }).collect())
+    gray(mask.width(), mask.height(), mask.to_gray8())
 }
 
 /// 8-bit map of values in `[0, 1]` (255 = 1).
 pub fn unit_png(map: &GrayImage) -> Result<Bytes> {
-    gray(map.width(), map.height(), map.data().iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect())
+    gray(map.width(), map.height(), map.to_unit8())
 }
 
 /// The live frame with change pixels tinted red (half opacity).

@@ -215,7 +215,19 @@ impl RgbImage {
     }
 }
 
+impl Mask {
+    /// 8-bit grey: 255 where set, 0 elsewhere.
+    pub fn to_gray8(&self) -> Vec<u8> {
+        self.data.iter().map(|&m| if m { 255 } else { 0 }).collect()
+    }
+}
+
 impl GrayImage {
+    /// 8-bit grey of values in `[0, 1]` (clamped; 255 = 1).
+    pub fn to_unit8(&self) -> Vec<u8> {
+        self.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect()
+    }
+
     /// Converts an interleaved 8-bit RGB buffer straight to luma in `[0, 1]`.
     pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> Result<Self, VisionError> {
         Ok(RgbImage::from_rgb8(width, height, rgb)?.to_gray())
