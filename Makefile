@@ -78,7 +78,7 @@ MODEL_DATA  ?= $(CURDIR)/data/training
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
-	train-detector-baseline train-detector-dev eval export-descriptor export-detector
+	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -116,18 +116,31 @@ $(MODEL_DATA)/sim-paper/manifest.json:
 $(MODEL_DATA)/sim-test/manifest.json:
 	$(SIM) --preset paper --out $(MODEL_DATA)/sim-test --seed 21 --live-runs 2 --live-frames 30
 
-$(MODEL_DATA)/pre-paper/preprocess.json: $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
-	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-paper --domains flooring,store --overwrite
+# One preprocess output per training domain, so a domain's training can start while the next is preprocessed.
+$(MODEL_DATA)/pre-%/preprocess.json: $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
+	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-$* --domains $* --overwrite
 
-DETECTOR_TRAIN = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline \
-	--preprocessed $(MODEL_DATA)/pre-paper --domains flooring --arch cscdnet-lite --steps 450 --batch 4 \
-	--val-run live07 --threads 1
+# The shipped recipe (training/changedet_training/train_detector.py says why each part is there): class-
+# weighted cross-entropy + Dice, aligned 192x256 crops, Adam 1e-3 with cosine decay; one thread per run so
+# a proposed model and its baseline train side by side (`make -j2 train-detector train-detector-baseline`).
+DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop 192x256 --change-weight auto \
+	--dice 1 --lr 1e-3 --lr-schedule cosine --val-run live07 --threads 1
+DETECTOR_STEPS ?= 700
+# $(call train_detector,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
+train_detector = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline \
+	--preprocessed $(MODEL_DATA)/pre-$(1) --domains $(1) --polarity $(2) --run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
 
-train-detector: $(VPY) $(MODEL_DATA)/pre-paper/preprocess.json ## The default detector: flooring, attention `unexplained` (resumable)
-	$(DETECTOR_TRAIN) --polarity unexplained --run $(CKPT)/det-flooring-unexplained
+train-detector: $(VPY) $(MODEL_DATA)/pre-flooring/preprocess.json ## The default detector: flooring, attention `unexplained`
+	$(call train_detector,flooring,unexplained)
 
-train-detector-baseline: $(VPY) $(MODEL_DATA)/pre-paper/preprocess.json ## The baseline: same data, seed and steps, attention = ones
-	$(DETECTOR_TRAIN) --polarity none --run $(CKPT)/det-flooring-none
+train-detector-baseline: $(VPY) $(MODEL_DATA)/pre-flooring/preprocess.json ## The baseline: same data, seed and steps, attention = ones
+	$(call train_detector,flooring,none)
+
+train-detector-store: $(VPY) $(MODEL_DATA)/pre-store/preprocess.json ## Cross-domain: the same recipe trained on `store`
+	$(call train_detector,store,unexplained)
+
+train-detector-store-baseline: $(VPY) $(MODEL_DATA)/pre-store/preprocess.json ## Its baseline (attention = ones)
+	$(call train_detector,store,none)
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
 	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \

@@ -1,6 +1,10 @@
 """Training of the change detector (CSCDNet or its light variant) with pixel-wise cross-entropy.
 
-As in CSCDNet: 2-class softmax cross-entropy per pixel, Adam at 1e-4. Seeded; the run directory holds a
+CSCDNet's recipe is the default: 2-class softmax cross-entropy per pixel, Adam at 1e-4, whole frames.
+What the shipped detector uses on top (``losses.py`` and ``data/crops.py`` say why): ``--change-weight``
+(``auto``: the background/change pixel ratio of the training set, at most ``AUTO_WEIGHT_CAP``), ``--dice``,
+``--crop`` (aligned random crops, more steps per CPU-minute) and ``--lr-schedule cosine`` (decay to 0 by the
+last step, computed from the step so a resumed run continues it). Seeded; the run directory holds a
 resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel precision/recall/F1 on the
 validation run at 0.5 and at the threshold that maximises F1 there (the threshold the export records as
 ``changedet.threshold``; test sites never choose it).
@@ -20,17 +24,19 @@ Two data sources:
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
 import torch
-from torch.nn import functional as F
 from tqdm import tqdm
 
 from .data import detector as gt_flow
 from .data import preprocessed
+from .data.crops import random_crop
 from .data.sim import Dataset
 from .export import DETECTORS
+from .losses import balanced_change_weight, change_fraction, change_loss
 from .runs import (
     add_training_arguments,
     optimise,
@@ -44,6 +50,35 @@ from .runs import (
 
 DEV_LABEL = "development: GT-flow warping, attention=ones"
 THRESHOLDS = [round(0.05 * i, 2) for i in range(1, 20)]
+AUTO_WEIGHT_CAP = 50.0
+
+
+def _crop_size(text: str) -> tuple[int, int]:
+    """``HxW`` (pixels, height first) → (H, W)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"crop must be HxW in pixels, e.g. 192x256, got {text!r}") from err
+    return h, w
+
+
+def _change_weight(text: str) -> str | float:
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"change weight must be a number or 'auto', got {text!r}") from err
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"change weight must be positive, got {value}")
+    return value
+
+
+def scheduled_lr(base: float, schedule: str, step: int, steps: int) -> float:
+    """The learning rate for 0-based ``step`` of ``steps``: constant, or cosine from ``base`` to 0."""
+    if schedule == "constant":
+        return base
+    return 0.5 * base * (1.0 + math.cos(math.pi * min(step, steps) / steps))
 
 
 def _prf(tp: int, fp: int, fn: int) -> dict[str, float]:
@@ -81,6 +116,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--warp", choices=["gt-flow", "pipeline"], required=True, help="data source (see above)")
     p.add_argument("--domains", default="flooring,store,office,hallway")
     p.add_argument("--val-run", default="live01", help="live run held out for validation in every domain")
+    p.add_argument("--change-weight", type=_change_weight, default=1.0, help="cross-entropy weight of class 'change'")
+    p.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (0: none)")
+    p.add_argument("--crop", type=_crop_size, default=None, help="train on aligned random HxW crops")
+    p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
 
@@ -114,6 +153,10 @@ def main(argv: list[str] | None = None) -> None:
         data, data_seed, label, polarity = str(args.data), dataset.seed, DEV_LABEL, "none"
     if not train or not val:
         p.error(f"no training or validation frames (val run {args.val_run!r}): {len(train)} / {len(val)}")
+    fraction = change_fraction([s.mask for s in train])
+    change_weight = (
+        balanced_change_weight(fraction, AUTO_WEIGHT_CAP) if args.change_weight == "auto" else args.change_weight
+    )
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     info = {
         "arch": cfg.arch,
@@ -125,6 +168,10 @@ def main(argv: list[str] | None = None) -> None:
         "warp": args.warp,
         "polarity": polarity,
         "label": label,
+        "loss": {"change_fraction": fraction, "change_weight": change_weight, "dice": args.dice},
+        "crop": list(args.crop) if args.crop else None,
+        "lr": args.lr,
+        "lr_schedule": args.lr_schedule,
     }
     step = 0
     ckpt = args.run / "last.pt"
@@ -137,8 +184,11 @@ def main(argv: list[str] | None = None) -> None:
     started = time.monotonic()
     bar = tqdm(total=args.steps, initial=step, desc=cfg.arch, dynamic_ncols=True)
     while step < args.steps:
-        live, ref, att, mask = collate([train[rng.randrange(len(train))] for _ in range(args.batch)])
-        loss = F.cross_entropy(model.logits(live, ref, att), mask)
+        batch = collate([train[rng.randrange(len(train))] for _ in range(args.batch)])
+        live, ref, att, mask = random_crop(batch, args.crop, rng) if args.crop else batch
+        for group in optimiser.param_groups:
+            group["lr"] = scheduled_lr(args.lr, args.lr_schedule, step, args.steps)
+        loss = change_loss(model.logits(live, ref, att), mask, change_weight, args.dice)
         optimise(optimiser, loss)
         step += 1
         bar.update(1)

@@ -123,9 +123,12 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert all(bool((s.attention == 1).all()) for s in baseline)
     run = tmp_path / "det"
     args = ["--warp", "pipeline", "--preprocessed", str(pre), "--polarity", "unexplained", "--domains", "flooring"]
-    train_detector.main(args + ["--run", str(run), "--batch", "1", "--steps", "2", "--val-run", "live01"])
+    shipped_recipe = ["--change-weight", "auto", "--dice", "1", "--crop", "192x256", "--lr-schedule", "cosine"]
+    train_detector.main(args + shipped_recipe + ["--run", str(run), "--batch", "1", "--steps", "2", "--val-run", "live01"])
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["val"]["frames"] == 1
     assert metrics["val"]["threshold"] in train_detector.THRESHOLDS
     info = torch.load(run / "last.pt", weights_only=False)["extra"]
     assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")
+    assert 0 < info["loss"]["change_fraction"] < 1 and info["loss"]["change_weight"] > 1
+    assert info["crop"] == [192, 256] and info["lr_schedule"] == "cosine"
