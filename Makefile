@@ -59,11 +59,12 @@ test: deps lint ## Every test: lint, unit, integration (SQLite and PostgreSQL), 
 	$(CARGO) test --lib --bins --tests
 	bash tests/scripts/api_smoke.sh
 
-bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion); registration load
+bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion); registration and detection load
 	$(CARGO) bench --bench pairing
 	$(CARGO) bench --bench sim_render
 	$(CARGO) bench --bench pipeline
 	bash benches/registration_load.sh
+	bash benches/detection_load.sh
 
 clean-deps: ## Remove the project-local tools
 	rm -rf $(DEPS)
@@ -78,7 +79,7 @@ MODEL_DATA  ?= $(CURDIR)/data/training
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
-	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector
+	train-detector-baseline train-detector-dev eval export-descriptor export-detector
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -116,31 +117,39 @@ $(MODEL_DATA)/sim-paper/manifest.json:
 $(MODEL_DATA)/sim-test/manifest.json:
 	$(SIM) --preset paper --out $(MODEL_DATA)/sim-test --seed 21 --live-runs 2 --live-frames 30
 
-# One preprocess output per training domain, so a domain's training can start while the next is preprocessed.
+# One preprocess output per site, so a site's training data can be used while the next is preprocessed.
 $(MODEL_DATA)/pre-%/preprocess.json: $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
 	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-$* --domains $* --overwrite
+
+# More flooring sites (other seeds, three live runs of 40 frames each): a detector trained on one room
+# learns that room (train_detector.py), so the shipped one sees five and is validated on the last.
+FLOORING_SITES = 12 13 14
+FLOORING_VAL_SITE = 15
+$(MODEL_DATA)/sim-flooring-%/manifest.json:
+	$(SIM) --preset paper --domains flooring --seed $* --live-runs 3 --live-frames 40 --out $(MODEL_DATA)/sim-flooring-$*
+
+$(MODEL_DATA)/pre-flooring-%/preprocess.json: $(MODEL_DATA)/sim-flooring-%/manifest.json $(ORT_LIB)
+	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-flooring-$* --out $(MODEL_DATA)/pre-flooring-$* --domains flooring --overwrite
+
+FLOORING_PRE = $(MODEL_DATA)/pre-flooring/preprocess.json $(foreach s,$(FLOORING_SITES) $(FLOORING_VAL_SITE),$(MODEL_DATA)/pre-flooring-$(s)/preprocess.json)
 
 # The shipped recipe (training/changedet_training/train_detector.py says why each part is there): class-
 # weighted cross-entropy + Dice, aligned 192x256 crops, Adam 1e-3 with cosine decay; one thread per run so
 # a proposed model and its baseline train side by side (`make -j2 train-detector train-detector-baseline`).
 DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop 192x256 --change-weight auto \
-	--dice 1 --lr 1e-3 --lr-schedule cosine --val-run live07 --threads 1
-DETECTOR_STEPS ?= 700
-# $(call train_detector,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
-train_detector = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline \
-	--preprocessed $(MODEL_DATA)/pre-$(1) --domains $(1) --polarity $(2) --run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
+	--dice 1 --lr 1e-3 --lr-schedule cosine --threads 1
+DETECTOR_STEPS ?= 1000
+# $(call train_flooring,POLARITY): checkpoints in $(CKPT)/det-flooring-POLARITY (resumable)
+train_flooring = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline --domains flooring \
+	--preprocessed $(MODEL_DATA)/pre-flooring $(foreach s,$(FLOORING_SITES),$(MODEL_DATA)/pre-flooring-$(s)) \
+	--val-preprocessed $(MODEL_DATA)/pre-flooring-$(FLOORING_VAL_SITE) --polarity $(1) \
+	--run $(CKPT)/det-flooring-$(1) $(DETECTOR_RECIPE)
 
-train-detector: $(VPY) $(MODEL_DATA)/pre-flooring/preprocess.json ## The default detector: flooring, attention `unexplained`
-	$(call train_detector,flooring,unexplained)
+train-detector: $(VPY) $(FLOORING_PRE) ## The default detector: five flooring sites, attention `unexplained`
+	$(call train_flooring,unexplained)
 
-train-detector-baseline: $(VPY) $(MODEL_DATA)/pre-flooring/preprocess.json ## The baseline: same data, seed and steps, attention = ones
-	$(call train_detector,flooring,none)
-
-train-detector-store: $(VPY) $(MODEL_DATA)/pre-store/preprocess.json ## Cross-domain: the same recipe trained on `store`
-	$(call train_detector,store,unexplained)
-
-train-detector-store-baseline: $(VPY) $(MODEL_DATA)/pre-store/preprocess.json ## Its baseline (attention = ones)
-	$(call train_detector,store,none)
+train-detector-baseline: $(VPY) $(FLOORING_PRE) ## The baseline: same data, seed and steps, attention = ones
+	$(call train_flooring,none)
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
 	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \

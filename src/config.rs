@@ -49,6 +49,22 @@ pub struct ServerConfig {
     pub shutdown_grace_s: u64,
     /// Allow a non-loopback listener although there is no authentication.
     pub allow_remote_without_auth: bool,
+    /// Concurrent CPU-heavy tasks (decode, vision, inference); 0 = one per core.
+    pub cpu_workers: usize,
+    /// Longest a request waits for a CPU worker before it is refused as overloaded, milliseconds.
+    pub admission_wait_ms: u64,
+    /// The `Retry-After` given with an overload refusal, seconds.
+    pub retry_after_s: u64,
+}
+
+impl ServerConfig {
+    /// The CPU workers: `cpu_workers`, or one per core when it is 0.
+    pub fn cpu_worker_count(&self) -> usize {
+        match self.cpu_workers {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
 }
 
 /// `[storage]`.
@@ -89,6 +105,9 @@ pub struct LimitsConfig {
 
 /// Most ORT sessions per model.
 pub const MAX_SESSIONS_PER_MODEL: usize = 16;
+
+/// Most CPU workers (`server.cpu_workers`); each is a blocking thread doing a whole detection.
+pub const MAX_CPU_WORKERS: usize = 256;
 
 /// `[inference]`.
 #[derive(Debug, Clone, Deserialize)]
@@ -203,6 +222,7 @@ impl Config {
             ("storage.max_connections", u64::from(self.storage.max_connections)),
             ("storage.sweep_interval_s", self.storage.sweep_interval_s),
             ("server.request_timeout_s", self.server.request_timeout_s),
+            ("server.retry_after_s", self.server.retry_after_s),
             ("inference.sessions_per_model", self.inference.sessions_per_model as u64),
         ];
         if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
@@ -213,6 +233,18 @@ impl Config {
                 "inference.sessions_per_model",
                 format!("must be at most {MAX_SESSIONS_PER_MODEL} (each session holds its own copy of the model)"),
             ));
+        }
+        if self.server.admission_wait_ms >= self.server.request_timeout_s * 1000 {
+            return Err(key_error(
+                "server.admission_wait_ms",
+                format!(
+                    "must be shorter than server.request_timeout_s ({} s), or the timeout answers first",
+                    self.server.request_timeout_s
+                ),
+            ));
+        }
+        if self.server.cpu_workers > MAX_CPU_WORKERS {
+            return Err(key_error("server.cpu_workers", format!("must be at most {MAX_CPU_WORKERS}")));
         }
         if limits.max_image_bytes > 1 << 30 {
             return Err(key_error("limits.max_image_bytes", "must be at most 1 GiB"));
@@ -353,6 +385,21 @@ mod tests {
         assert!(Config::load_from(Some(&path), env(&[])).unwrap_err().to_string().contains("limits.max_image_byte"));
         std::fs::write(&path, "[limits]\nmax_image_bytes = \"big\"\n").unwrap();
         assert!(Config::load_from(Some(&path), env(&[])).unwrap_err().to_string().contains("expected integer"));
+    }
+
+    #[test]
+    fn admission_limits_are_checked_against_each_other() {
+        let c = Config::defaults();
+        assert_eq!((c.server.cpu_workers, c.server.admission_wait_ms, c.server.retry_after_s), (0, 10000, 1));
+        assert!(c.server.cpu_worker_count() >= 1);
+        let err = Config::load_from(None, env(&[("CHANGEDET__SERVER__ADMISSION_WAIT_MS", "30000")])).unwrap_err();
+        assert!(err.to_string().contains("server.admission_wait_ms") && err.to_string().contains("shorter"), "{err}");
+        let err = Config::load_from(None, env(&[("CHANGEDET__SERVER__RETRY_AFTER_S", "0")])).unwrap_err();
+        assert!(err.to_string().contains("server.retry_after_s"), "{err}");
+        let err = Config::load_from(None, env(&[("CHANGEDET__SERVER__CPU_WORKERS", "1000")])).unwrap_err();
+        assert!(err.to_string().contains("server.cpu_workers"), "{err}");
+        let c = Config::load_from(None, env(&[("CHANGEDET__SERVER__CPU_WORKERS", "3")])).unwrap();
+        assert_eq!(c.server.cpu_worker_count(), 3);
     }
 
     #[test]

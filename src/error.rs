@@ -63,6 +63,16 @@ pub enum Error {
     /// A dependency (database, models) is not available now.
     #[error("service unavailable: {0}")]
     Unavailable(String),
+    /// Every CPU worker stayed busy for as long as a request may wait to start.
+    #[error("overloaded: all {workers} CPU workers stayed busy for {waited_ms} ms; retry in {retry_after_s} s")]
+    Overloaded {
+        /// How many CPU workers there are.
+        workers: usize,
+        /// How long the request waited.
+        waited_ms: u64,
+        /// When to retry, seconds (also the `Retry-After` header / `retry-after` metadata).
+        retry_after_s: u64,
+    },
     /// A bug or an infrastructure failure; the cause is logged, not returned.
     #[error("internal error")]
     Internal(#[source] anyhow::Error),
@@ -92,6 +102,7 @@ impl Error {
             Self::TooManyItems { .. } => "too_many_items",
             Self::NoReference(_) => "no_reference",
             Self::Unavailable(_) => "unavailable",
+            Self::Overloaded { .. } => "overloaded",
             Self::Internal(_) => "internal",
         }
     }
@@ -109,7 +120,7 @@ impl Error {
             Self::NotFound(_) => S::NOT_FOUND,
             Self::AlreadyExists(_) => S::CONFLICT,
             Self::NoReference(_) => S::UNPROCESSABLE_ENTITY,
-            Self::Unavailable(_) => S::SERVICE_UNAVAILABLE,
+            Self::Unavailable(_) | Self::Overloaded { .. } => S::SERVICE_UNAVAILABLE,
             Self::Internal(_) => S::INTERNAL_SERVER_ERROR,
         }
     }
@@ -124,12 +135,20 @@ impl Error {
             | Self::UnsupportedImageFormat(_)
             | Self::UnsupportedMediaType(_)
             | Self::ImageTooLarge { .. } => C::InvalidArgument,
-            Self::PayloadTooLarge { .. } | Self::TooManyItems { .. } => C::ResourceExhausted,
+            Self::PayloadTooLarge { .. } | Self::TooManyItems { .. } | Self::Overloaded { .. } => C::ResourceExhausted,
             Self::NotFound(_) => C::NotFound,
             Self::AlreadyExists(_) => C::AlreadyExists,
             Self::NoReference(_) => C::FailedPrecondition,
             Self::Unavailable(_) => C::Unavailable,
             Self::Internal(_) => C::Internal,
+        }
+    }
+
+    /// Seconds after which the client should retry, for the cases that have one.
+    pub fn retry_after_s(&self) -> Option<u64> {
+        match self {
+            Self::Overloaded { retry_after_s, .. } => Some(*retry_after_s),
+            _ => None,
         }
     }
 
@@ -161,6 +180,18 @@ mod tests {
         assert_eq!(e.public_message(), "internal error");
         assert_eq!(e.http_status(), http::StatusCode::INTERNAL_SERVER_ERROR);
         assert_eq!(e.grpc_code(), tonic::Code::Internal);
+    }
+
+    #[test]
+    fn an_overload_tells_both_protocols_when_to_retry() {
+        let overloaded = || Error::Overloaded { workers: 2, waited_ms: 10, retry_after_s: 3 };
+        let response = axum::response::IntoResponse::into_response(overloaded());
+        assert_eq!(response.status(), http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(response.headers()[http::header::RETRY_AFTER], "3");
+        let status = tonic::Status::from(overloaded());
+        assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+        assert_eq!(status.metadata().get("retry-after").expect("retry-after metadata"), "3");
+        assert_eq!(status.message(), "overloaded: all 2 CPU workers stayed busy for 10 ms; retry in 3 s");
     }
 
     #[test]

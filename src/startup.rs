@@ -17,7 +17,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
 use crate::inference::{Models, init_runtime};
-use crate::service::Service;
+use crate::service::{Admission, Service};
 use crate::storage::Storage;
 use crate::telemetry::Metrics;
 
@@ -41,7 +41,13 @@ impl Application {
         let models =
             tokio::task::spawn_blocking(move || Models::load(&inference)).await?.map_err(anyhow::Error::msg)?;
         let storage = Storage::open(&config.storage).await?;
-        let service = Service::new(storage, config.limits.clone(), config.pairing, runtime, models).await?;
+        let server = &config.server;
+        let admission = Admission::new(
+            server.cpu_worker_count(),
+            Duration::from_millis(server.admission_wait_ms),
+            server.retry_after_s,
+        );
+        let service = Service::new(storage, config.limits.clone(), config.pairing, runtime, models, admission).await?;
         let http = TcpListener::bind(config.server.http_addr)
             .await
             .with_context(|| format!("binding HTTP on {}", config.server.http_addr))?;

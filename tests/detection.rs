@@ -255,6 +255,69 @@ async fn bad_detection_requests_are_refused_with_the_reason() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_that_find_every_cpu_worker_busy_are_refused_with_a_retry_hint() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.server.cpu_workers = 1;
+    config.server.admission_wait_ms = 0;
+    config.server.retry_after_s = 2;
+    let server = TestServer::start(config).await;
+    register_references(&server).await;
+    let frame = &runs(RunKind::Live)[0].1;
+    let p = frame.slam_pose;
+    let metadata = json!({"pose": {"x": p.x, "y": p.y, "yaw": p.yaw}, "captured_at": "2026-12-12T10:00:00Z"});
+    let send = || {
+        let form = reqwest::multipart::Form::new()
+            .part(
+                "metadata",
+                reqwest::multipart::Part::text(metadata.to_string()).mime_str("application/json").unwrap(),
+            )
+            .part("image", reqwest::multipart::Part::bytes(file(&frame.rgb)).file_name("live"));
+        server.client.post(server.url(&format!("/v1/sites/{SITE}/detect"))).multipart(form).send()
+    };
+    // Three at once on one worker that refuses at once: one runs, the others are told to come back.
+    let answers = futures::future::join_all((0..3).map(|_| send())).await;
+    let (mut ran, mut refused) = (0, 0);
+    for answer in answers {
+        let answer = answer.unwrap();
+        match answer.status().as_u16() {
+            201 => ran += 1,
+            503 => {
+                assert_eq!(answer.headers()["retry-after"], "2");
+                let body: Value = answer.json().await.unwrap();
+                assert_eq!(body["error"]["code"], "overloaded", "{body}");
+                assert!(body["error"]["message"].as_str().unwrap().contains("1 CPU workers"), "{body}");
+                refused += 1;
+            }
+            other => panic!("unexpected status {other}: {}", answer.text().await.unwrap()),
+        }
+    }
+    assert!(ran >= 1 && refused >= 1, "{ran} ran, {refused} refused");
+
+    // gRPC: RESOURCE_EXHAUSTED with the hint in the metadata, while an HTTP detection holds the worker.
+    let grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let request = || pb::DetectRequest {
+        site_id: SITE.into(),
+        pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
+        captured_at: "2026-12-12T10:00:00Z".into(),
+        image: file(&frame.rgb),
+        options: None,
+    };
+    let (mut a, mut b) = (grpc.clone(), grpc.clone());
+    let (http, first, second) = tokio::join!(send(), a.detect(request()), b.detect(request()));
+    let refusals: Vec<tonic::Status> = [first, second].into_iter().filter_map(Result::err).collect();
+    assert!(!refusals.is_empty(), "both gRPC detections ran beside the HTTP one on a single worker");
+    for status in &refusals {
+        assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+        assert_eq!(status.metadata().get("retry-after").unwrap(), "2");
+    }
+    assert!(matches!(http.unwrap().status().as_u16(), 201 | 503));
+    // Once the worker is free, the next one runs.
+    assert_eq!(send().await.unwrap().status(), 201);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn grpc_detects_unary_and_over_a_stream_that_survives_a_bad_frame() {
     let data = TestData::new(Backend::Sqlite).await;
     let server = TestServer::start(data.config()).await;

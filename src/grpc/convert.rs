@@ -7,7 +7,11 @@ use crate::service::{ItemOutcome, PairedReference, PairingOverrides, RegisterInp
 
 impl From<Error> for tonic::Status {
     fn from(e: Error) -> Self {
-        tonic::Status::new(e.grpc_code(), e.public_message())
+        let mut status = tonic::Status::new(e.grpc_code(), e.public_message());
+        if let Some(seconds) = e.retry_after_s() {
+            status.metadata_mut().insert("retry-after", seconds.into());
+        }
+        status
     }
 }
 

@@ -39,7 +39,11 @@ impl ErrorDetail {
 impl IntoResponse for Error {
     fn into_response(self) -> Response {
         let body = ErrorBody { error: ErrorDetail::of(&self) };
-        (self.http_status(), Json(body)).into_response()
+        let mut response = (self.http_status(), Json(body)).into_response();
+        if let Some(seconds) = self.retry_after_s() {
+            response.headers_mut().insert(http::header::RETRY_AFTER, http::HeaderValue::from(seconds));
+        }
+        response
     }
 }
 

@@ -5,6 +5,7 @@
 //! later addition, and roles can then be checked here without touching every
 //! handler.
 
+mod admission;
 mod batch;
 mod changes;
 mod detect;
@@ -17,8 +18,7 @@ mod sites;
 
 use std::sync::Arc;
 
-use tokio::sync::Semaphore;
-
+pub use admission::Admission;
 pub use batch::{Batch, ItemOutcome};
 pub use changes::ChangeImage;
 pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
@@ -59,8 +59,8 @@ struct Inner {
     indexes: SiteIndexes,
     limits: LimitsConfig,
     pairing: PairingParams,
-    /// Bounds CPU-heavy work (decoding, vision, inference) to one task per core.
-    cpu: Semaphore,
+    /// Bounds CPU-heavy work (decoding, vision, inference) and refuses what cannot start in time.
+    cpu: Admission,
     runtime: RuntimeInfo,
     models: Arc<Models>,
 }
@@ -86,10 +86,9 @@ impl Service {
         pairing: PairingParams,
         runtime: RuntimeInfo,
         models: Models,
+        cpu: Admission,
     ) -> anyhow::Result<Self> {
         let indexes = SiteIndexes::load(&storage.db).await?;
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let cpu = Semaphore::new(cores);
         let models = Arc::new(models);
         Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, cpu, runtime, models }) })
     }
@@ -123,9 +122,9 @@ impl Service {
         }
     }
 
-    /// Runs CPU-heavy work on the blocking pool, at most one task per core.
+    /// Runs CPU-heavy work on the blocking pool once admitted (see [`Admission`]).
     async fn run_cpu<T: Send + 'static>(&self, work: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
-        let _permit = self.inner.cpu.acquire().await.map_err(Error::internal)?;
+        let _permit = self.inner.cpu.admit().await?;
         tokio::task::spawn_blocking(work).await.map_err(Error::internal)?
     }
 

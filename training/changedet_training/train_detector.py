@@ -6,14 +6,19 @@ What the shipped detector uses on top (``losses.py`` and ``data/crops.py`` say w
 ``--crop`` (aligned random crops, more steps per CPU-minute) and ``--lr-schedule cosine`` (decay to 0 by the
 last step, computed from the step so a resumed run continues it). Seeded; the run directory holds a
 resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel precision/recall/F1 on the
-validation run at 0.5 and at the threshold that maximises F1 there (the threshold the export records as
+validation run at 0.5 and at the threshold of 0.01–0.95 that maximises F1 there, scored as the service
+scores (probability × alignment certainty for the pipeline source) (the threshold the export records as
 ``changedet.threshold``; test sites never choose it).
 
 Two data sources:
 
-- ``--warp pipeline --preprocessed DIR --polarity P``: the output of ``changedet preprocess`` (the service's
-  own warping and attention, ``data/preprocessed.py``); ``--polarity none`` trains the baseline without
-  attention (attention = ones). This is what the shipped detector is trained on.
+- ``--warp pipeline --preprocessed DIR [DIR …] --polarity P``: the output of ``changedet preprocess`` (the
+  service's own warping and attention, ``data/preprocessed.py``), one directory per site; ``--polarity none``
+  trains the baseline without attention (attention = ones). This is what the shipped detector is trained
+  on. A model trained on one site learns that room: on the training site (other live runs) the first
+  such model reached F1 0.16, on an unseen site of the same domain 0.004. So the shipped detector trains
+  on several sites and validates on a site it never saw (``--val-preprocessed DIR``); without it the live
+  run ``--val-run`` of every training site is held out.
 - ``--warp gt-flow --data DIR``: the development source (ground-truth flow warping, attention = ones;
   ``data/detector.py``), labelled so in the model's metadata.
 
@@ -49,7 +54,8 @@ from .runs import (
 )
 
 DEV_LABEL = "development: GT-flow warping, attention=ones"
-THRESHOLDS = [round(0.05 * i, 2) for i in range(1, 20)]
+# Fine steps at the low end: a detector trained with a heavy change weight can peak there.
+THRESHOLDS = [0.01, 0.02, 0.03, 0.04] + [round(0.05 * i, 2) for i in range(1, 20)]
 AUTO_WEIGHT_CAP = 50.0
 
 
@@ -87,14 +93,19 @@ def _prf(tp: int, fp: int, fn: int) -> dict[str, float]:
     return {"precision": precision, "recall": recall, "f1": 2 * precision * recall / max(precision + recall, 1e-12)}
 
 
-def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate) -> dict:
-    """Pooled pixel precision/recall/F1 at 0.5 and at the F1-maximising threshold of ``THRESHOLDS``."""
+def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, certainty=None) -> dict:
+    """Pooled pixel precision/recall/F1 at 0.5 and at the F1-maximising threshold of ``THRESHOLDS``.
+
+    With ``certainty`` (samples → [N,H,W] of 1 − u) the score is what the service thresholds, the
+    probability times the alignment certainty, so the chosen threshold is the one the service needs."""
     counts = {t: [0, 0, 0] for t in THRESHOLDS}
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
             live, ref, att, mask = collate(samples[i : i + batch])
             prob = model(live, ref, att)[:, 0]
+            if certainty is not None:
+                prob = prob * certainty(samples[i : i + batch])
             truth = mask.bool()
             for t, c in counts.items():
                 pred = prob >= t
@@ -110,7 +121,8 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate) ->
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, help="simulator data set (for --warp gt-flow)")
-    p.add_argument("--preprocessed", type=Path, help="changedet preprocess output (for --warp pipeline)")
+    p.add_argument("--preprocessed", type=Path, nargs="+", help="changedet preprocess outputs, one per site (--warp pipeline)")
+    p.add_argument("--val-preprocessed", type=Path, help="preprocess output of a held-out site to validate on")
     p.add_argument("--polarity", choices=preprocessed.POLARITIES, default="none", help="attention (pipeline only)")
     p.add_argument("--arch", choices=sorted(DETECTORS), default="cscdnet-lite")
     p.add_argument("--warp", choices=["gt-flow", "pipeline"], required=True, help="data source (see above)")
@@ -132,14 +144,26 @@ def main(argv: list[str] | None = None) -> None:
     if args.warp == "pipeline":
         if args.preprocessed is None:
             p.error("--warp pipeline needs --preprocessed")
-        samples, manifest = preprocessed.load_samples(
-            args.preprocessed, domains, args.polarity, cfg.input_size, cfg.attention_grid
-        )
-        train = [s for s in samples if s.run != args.val_run]
-        val = [s for s in samples if s.run == args.val_run]
-        collate = preprocessed.collate
-        data, data_seed = manifest["dataset"], manifest["dataset_seed"]
-        label = f"pipeline: changedet preprocess (T={manifest['sequence_half_length']}), attention {args.polarity}"
+        def load(root: Path) -> tuple[list, dict]:
+            return preprocessed.load_samples(root, domains, args.polarity, cfg.input_size, cfg.attention_grid)
+
+        sites = [load(root) for root in args.preprocessed]
+        if args.val_preprocessed is None:
+            train = [s for samples, _ in sites for s in samples if s.run != args.val_run]
+            val = [s for samples, _ in sites for s in samples if s.run == args.val_run]
+        else:
+            train = [s for samples, _ in sites for s in samples]
+            val_samples, val_manifest = load(args.val_preprocessed)
+            val = val_samples
+        collate, certainty = preprocessed.collate, preprocessed.certainty
+        data = [m["dataset"] for _, m in sites]
+        data_seed = [m["dataset_seed"] for _, m in sites]
+        if args.val_preprocessed is not None:
+            info_val = {"val_data": val_manifest["dataset"], "val_data_seed": val_manifest["dataset_seed"]}
+        else:
+            info_val = {}
+        half_lengths = sorted({m["sequence_half_length"] for _, m in sites})
+        label = f"pipeline: changedet preprocess (T={'/'.join(map(str, half_lengths))}), attention {args.polarity}"
         polarity = args.polarity
     else:
         if args.data is None:
@@ -149,8 +173,9 @@ def main(argv: list[str] | None = None) -> None:
         grid = cfg.attention_grid
         train = gt_flow.gt_flow_samples(dataset, domains, live_runs - {args.val_run}, cfg.input_size, grid)
         val = gt_flow.gt_flow_samples(dataset, domains, {args.val_run}, cfg.input_size, grid)
-        collate = gt_flow.collate
+        collate, certainty = gt_flow.collate, None
         data, data_seed, label, polarity = str(args.data), dataset.seed, DEV_LABEL, "none"
+        info_val = {}
     if not train or not val:
         p.error(f"no training or validation frames (val run {args.val_run!r}): {len(train)} / {len(val)}")
     fraction = change_fraction([s.mask for s in train])
@@ -163,7 +188,8 @@ def main(argv: list[str] | None = None) -> None:
         "data": data,
         "data_seed": data_seed,
         "domains": domains,
-        "val_run": args.val_run,
+        "val_run": None if args.val_preprocessed else args.val_run,
+        **info_val,
         "seed": args.seed,
         "warp": args.warp,
         "polarity": polarity,
@@ -203,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
             break
     bar.close()
     if step >= args.steps:
-        metrics = {"val": pixel_metrics(model, val, args.batch, collate), "steps": step}
+        metrics = {"val": pixel_metrics(model, val, args.batch, collate, certainty), "steps": step}
         write_json(args.run / "metrics.json", metrics)
         log.info("done at step %d: %s", step, metrics)
 

@@ -132,3 +132,13 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")
     assert 0 < info["loss"]["change_fraction"] < 1 and info["loss"]["change_weight"] > 1
     assert info["crop"] == [192, 256] and info["lr_schedule"] == "cosine"
+
+    # Several sites train one model; a held-out site validates it (all of its frames).
+    held_out = tmp_path / "pre-held-out"
+    fake_preprocess(tiny_dataset, held_out)
+    sites = ["--preprocessed", str(pre), str(pre), "--val-preprocessed", str(held_out)]
+    multi = tmp_path / "det-multi"
+    train_detector.main(args[:2] + sites + args[4:] + ["--run", str(multi), "--batch", "1", "--steps", "1"])
+    assert json.loads((multi / "metrics.json").read_text())["val"]["frames"] == 3
+    info = torch.load(multi / "last.pt", weights_only=False)["extra"]
+    assert info["val_run"] is None and info["val_data"] == str(tiny_dataset) and len(info["data"]) == 2

@@ -2,7 +2,8 @@
 
 ``preprocess.json`` (written by ``src/preprocess.rs``) lists every paired live frame with the files of its
 warped reference, uncertainty and attention grid in both polarities; the live frame and its ground-truth
-mask stay in the simulator data set the manifest names. Images are stored as uint8 and converted per batch,
+mask stay in the simulator data set the manifest names. The alignment uncertainty is read too: the service thresholds prob · (1 − u), so the
+validation threshold is chosen on that (``train_detector.pixel_metrics``). Images are stored as uint8 and converted per batch,
 so a few thousand samples fit in memory.
 """
 
@@ -31,12 +32,18 @@ class StoredSample:
     mask: torch.Tensor  # [H,W] int64, 1 = changed
     run: str
     domain: str
+    certainty: torch.Tensor  # [H,W] uint8, 255·(1 − alignment uncertainty): what the service multiplies in
 
 
 def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
     t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float()
     out = F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0]
     return out.round().clamp(0, 255).to(torch.uint8)
+
+
+def _resize_gray(gray: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    t = torch.from_numpy(gray.astype(np.float32))[None, None]
+    return F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0, 0].round().clamp(0, 255).to(torch.uint8)
 
 
 def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
@@ -77,9 +84,15 @@ def load_samples(
                 mask=_resize_mask(frame.mask(), size),
                 run=rec["run"],
                 domain=rec["domain"],
+                certainty=_resize_gray(255 - np.asarray(Image.open(root / rec["uncertainty"]).convert("L")), size),
             )
         )
     return samples, manifest
+
+
+def certainty(samples: list[StoredSample]) -> torch.Tensor:
+    """[N,H,W] in [0,1]: 1 − the alignment uncertainty, the factor the service multiplies the probability by."""
+    return torch.stack([s.certainty for s in samples]).float() / 255.0
 
 
 def collate(samples: list[StoredSample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
