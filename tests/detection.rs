@@ -145,8 +145,8 @@ async fn detects_stores_and_serves_results(backend: Backend) {
         assert_eq!(get("live").await.unwrap().bytes().await.unwrap().to_vec(), file(&frame.rgb));
         assert_eq!(get("nope.png").await.unwrap().status(), 404);
     }
-    // Reported, not asserted: the shipped development detector (models/README.md) is not yet trained on the
-    // pipeline's own output, and its masks do not reliably overlap new objects.
+    // Reported, not asserted: the shipped detector is trained on flooring sites only and this is an office
+    // site; with the default certainty product its office F1 is 0.015 (docs/results.md).
     eprintln!("{overlapping} of {} live frames have a mask overlapping the new objects", live.len());
     server.stop().await;
 }
