@@ -151,17 +151,14 @@ def main(argv: list[str] | None = None) -> None:
         if args.val_preprocessed is None:
             train = [s for samples, _ in sites for s in samples if s.run != args.val_run]
             val = [s for samples, _ in sites for s in samples if s.run == args.val_run]
+            info_val = {}
         else:
             train = [s for samples, _ in sites for s in samples]
-            val_samples, val_manifest = load(args.val_preprocessed)
-            val = val_samples
+            val, val_manifest = load(args.val_preprocessed)
+            info_val = {"val_data": val_manifest["dataset"], "val_data_seed": val_manifest["dataset_seed"]}
         collate, certainty = preprocessed.collate, preprocessed.certainty
         data = [m["dataset"] for _, m in sites]
         data_seed = [m["dataset_seed"] for _, m in sites]
-        if args.val_preprocessed is not None:
-            info_val = {"val_data": val_manifest["dataset"], "val_data_seed": val_manifest["dataset_seed"]}
-        else:
-            info_val = {}
         half_lengths = sorted({m["sequence_half_length"] for _, m in sites})
         label = f"pipeline: changedet preprocess (T={'/'.join(map(str, half_lengths))}), attention {args.polarity}"
         polarity = args.polarity

@@ -35,15 +35,12 @@ class StoredSample:
     certainty: torch.Tensor  # [H,W] uint8, 255·(1 − alignment uncertainty): what the service multiplies in
 
 
-def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
-    t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float()
-    out = F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0]
-    return out.round().clamp(0, 255).to(torch.uint8)
-
-
-def _resize_gray(gray: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
-    t = torch.from_numpy(gray.astype(np.float32))[None, None]
-    return F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0, 0].round().clamp(0, 255).to(torch.uint8)
+def _resize_u8(image: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear resize of an 8-bit [H,W,C] image to [C,h,w], or of an [H,W] one to [h,w], kept as uint8."""
+    planes = image[..., None] if image.ndim == 2 else image
+    t = torch.from_numpy(np.ascontiguousarray(planes)).permute(2, 0, 1)[None].float()
+    out = F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0].round().clamp(0, 255).to(torch.uint8)
+    return out[0] if image.ndim == 2 else out
 
 
 def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
@@ -78,13 +75,13 @@ def load_samples(
             attention = torch.from_numpy(grid.astype(np.float32))[None]
         samples.append(
             StoredSample(
-                live=_resize_rgb(frame.rgb(), size),
-                reference=_resize_rgb(warped, size),
+                live=_resize_u8(frame.rgb(), size),
+                reference=_resize_u8(warped, size),
                 attention=attention,
                 mask=_resize_mask(frame.mask(), size),
                 run=rec["run"],
                 domain=rec["domain"],
-                certainty=_resize_gray(255 - np.asarray(Image.open(root / rec["uncertainty"]).convert("L")), size),
+                certainty=_resize_u8(255 - np.asarray(Image.open(root / rec["uncertainty"]).convert("L")), size),
             )
         )
     return samples, manifest
