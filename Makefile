@@ -79,7 +79,7 @@ MODEL_DATA  ?= $(CURDIR)/data/training
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
-	train-detector-baseline train-detector-dev eval export-descriptor export-detector
+	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -117,21 +117,31 @@ $(MODEL_DATA)/sim-paper/manifest.json:
 $(MODEL_DATA)/sim-test/manifest.json:
 	$(SIM) --preset paper --out $(MODEL_DATA)/sim-test --seed 21 --live-runs 2 --live-frames 30
 
-# One preprocess output per site, so a site's training data can be used while the next is preprocessed.
-$(MODEL_DATA)/pre-%/preprocess.json: $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
+# One preprocess output per domain of the paper set, so one domain's training data can be used while the
+# next is preprocessed. Static pattern rules (here and below), so pre-store-12 never matches pre-store.
+PAPER_DOMAINS = flooring store office hallway
+$(foreach d,$(PAPER_DOMAINS),$(MODEL_DATA)/pre-$(d)/preprocess.json): $(MODEL_DATA)/pre-%/preprocess.json: \
+	  $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
 	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-$* --domains $* --overwrite
 
-# More flooring sites (other seeds, three live runs of 40 frames each): a detector trained on one room
-# learns that room (train_detector.py), so the shipped one sees five and is validated on the last.
-FLOORING_SITES = 12 13 14
-FLOORING_VAL_SITE = 15
-$(MODEL_DATA)/sim-flooring-%/manifest.json:
-	$(SIM) --preset paper --domains flooring --seed $* --live-runs 3 --live-frames 40 --out $(MODEL_DATA)/sim-flooring-$*
+# More sites of a domain (other seeds, three live runs of 40 frames each): a detector trained on one room
+# learns that room (train_detector.py), so each detector sees five sites of its domain (the paper set's
+# plus seeds 12-14) and is validated on a sixth (seed 15). Rules per domain: sim-DOMAIN-SEED, pre-DOMAIN-SEED.
+TRAIN_SITES = 12 13 14
+VAL_SITE = 15
+TRAIN_DOMAINS = flooring store
+define domain_site_rules
+$(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/sim-$(1)-$(s)/manifest.json): $(MODEL_DATA)/sim-$(1)-%/manifest.json:
+	$$(SIM) --preset paper --domains $(1) --seed $$* --live-runs 3 --live-frames 40 --out $(MODEL_DATA)/sim-$(1)-$$*
 
-$(MODEL_DATA)/pre-flooring-%/preprocess.json: $(MODEL_DATA)/sim-flooring-%/manifest.json $(ORT_LIB)
-	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-flooring-$* --out $(MODEL_DATA)/pre-flooring-$* --domains flooring --overwrite
+$(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/pre-$(1)-$(s)/preprocess.json): $(MODEL_DATA)/pre-$(1)-%/preprocess.json: \
+	  $(MODEL_DATA)/sim-$(1)-%/manifest.json $(ORT_LIB)
+	$$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-$(1)-$$* --out $(MODEL_DATA)/pre-$(1)-$$* --domains $(1) --overwrite
+endef
+$(foreach d,$(TRAIN_DOMAINS),$(eval $(call domain_site_rules,$(d))))
 
-FLOORING_PRE = $(MODEL_DATA)/pre-flooring/preprocess.json $(foreach s,$(FLOORING_SITES) $(FLOORING_VAL_SITE),$(MODEL_DATA)/pre-flooring-$(s)/preprocess.json)
+# $(call domain_pre,DOMAIN): every preprocess output a DOMAIN detector trains and validates on
+domain_pre = $(MODEL_DATA)/pre-$(1)/preprocess.json $(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/pre-$(1)-$(s)/preprocess.json)
 
 # The shipped recipe (training/changedet_training/train_detector.py says why each part is there): class-
 # weighted cross-entropy + Dice, aligned 192x256 crops, Adam 1e-3 with cosine decay; one thread per run so
@@ -139,17 +149,23 @@ FLOORING_PRE = $(MODEL_DATA)/pre-flooring/preprocess.json $(foreach s,$(FLOORING
 DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop 192x256 --change-weight auto \
 	--dice 1 --lr 1e-3 --lr-schedule cosine --threads 1
 DETECTOR_STEPS ?= 1000
-# $(call train_flooring,POLARITY): checkpoints in $(CKPT)/det-flooring-POLARITY (resumable)
-train_flooring = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline --domains flooring \
-	--preprocessed $(MODEL_DATA)/pre-flooring $(foreach s,$(FLOORING_SITES),$(MODEL_DATA)/pre-flooring-$(s)) \
-	--val-preprocessed $(MODEL_DATA)/pre-flooring-$(FLOORING_VAL_SITE) --polarity $(1) \
-	--run $(CKPT)/det-flooring-$(1) $(DETECTOR_RECIPE)
+# $(call train_domain,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
+train_domain = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline --domains $(1) \
+	--preprocessed $(MODEL_DATA)/pre-$(1) $(foreach s,$(TRAIN_SITES),$(MODEL_DATA)/pre-$(1)-$(s)) \
+	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) \
+	--run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
 
-train-detector: $(VPY) $(FLOORING_PRE) ## The default detector: five flooring sites, attention `unexplained`
-	$(call train_flooring,unexplained)
+train-detector: $(VPY) $(call domain_pre,flooring) ## The default detector: five flooring sites, attention `unexplained`
+	$(call train_domain,flooring,unexplained)
 
-train-detector-baseline: $(VPY) $(FLOORING_PRE) ## The baseline: same data, seed and steps, attention = ones
-	$(call train_flooring,none)
+train-detector-baseline: $(VPY) $(call domain_pre,flooring) ## The baseline: same data, seed and steps, attention = ones
+	$(call train_domain,flooring,none)
+
+train-detector-store: $(VPY) $(call domain_pre,store) ## Cross-domain table: the same recipe on five store sites
+	$(call train_domain,store,unexplained)
+
+train-detector-store-baseline: $(VPY) $(call domain_pre,store) ## Its baseline (attention = ones)
+	$(call train_domain,store,none)
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
 	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
@@ -164,6 +180,10 @@ export: export-descriptor export-detector ## Write models/*.onnx from the checkp
 export-descriptor: $(VPY) eval-descriptor ## models/patch_descriptor.onnx (re-evaluates the descriptor first)
 	cd training && $(VPY) -m changedet_training.export descriptor --checkpoint $(CKPT)/descriptor/last.pt \
 	  --out ../models/patch_descriptor.onnx --metrics $(CKPT)/descriptor/eval.json
+
+rescore-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json ## Re-choose the shipped detector's scoring on its validation site (weights unchanged)
+	cd training && $(VPY) -m changedet_training.rescore --model ../models/change_detector.onnx --domains flooring \
+	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
 
 export-detector: $(VPY) ## models/change_detector.onnx from `make train-detector` (threshold from its validation)
 	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity unexplained \

@@ -15,15 +15,18 @@ use common::{Backend, TestData, TestServer};
 use serde_json::{Value, json};
 use tempfile::TempDir;
 
-const SITE: &str = "office";
+/// The shipped detector's domain (a site it never saw): the end-to-end overlap is asserted where the
+/// model is meant to work; docs/results.md has the other domains.
+const DOMAIN: Domain = Domain::Flooring;
+const SITE: &str = "flooring";
 
-/// One office data set: a reference run at 0.3 m spacing and one live run of three frames with new objects.
+/// One data set of `DOMAIN`: a reference run at 0.3 m spacing and one live run of three frames with new objects.
 fn dataset() -> &'static (TempDir, Dataset) {
     static DATA: OnceLock<(TempDir, Dataset)> = OnceLock::new();
     DATA.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let cfg = SimConfig { live_runs: 1, live_frames: 3, ..Preset::Small.config() };
-        generate(dir.path(), &cfg, "test", 5, &[Domain::Office]).unwrap();
+        generate(dir.path(), &cfg, "test", 5, &[DOMAIN]).unwrap();
         let ds = Dataset::load(dir.path()).unwrap();
         (dir, ds)
     })
@@ -31,7 +34,7 @@ fn dataset() -> &'static (TempDir, Dataset) {
 
 fn runs(kind: RunKind) -> Vec<(String, FrameEntry)> {
     let ds = &dataset().1;
-    let domain = ds.domain(Domain::Office).unwrap();
+    let domain = ds.domain(DOMAIN).unwrap();
     domain
         .runs
         .iter()
@@ -103,7 +106,7 @@ async fn detects_stores_and_serves_results(backend: Backend) {
     register_references(&server).await;
     let live = runs(RunKind::Live);
     let options = json!({"return_probability": true, "return_attention": true, "pairing": {"sequence_half_length": 2}});
-    let mut overlapping = 0;
+    let (mut overlapping, mut ious) = (0, Vec::new());
     for (_, frame) in &live {
         let (status, body) = detect(&server, frame, options.clone()).await;
         assert_eq!(status, 201, "{body}");
@@ -125,6 +128,7 @@ async fn detects_stores_and_serves_results(backend: Backend) {
             frame.index, body["frame_confidence"]
         );
         overlapping += usize::from(inter > 0);
+        ious.push(iou);
         for region in body["regions"].as_array().unwrap() {
             assert!(region["area"].as_u64().unwrap() >= 16);
             assert!((0.0..=1.0).contains(&region["confidence"].as_f64().unwrap()));
@@ -145,9 +149,27 @@ async fn detects_stores_and_serves_results(backend: Backend) {
         assert_eq!(get("live").await.unwrap().bytes().await.unwrap().to_vec(), file(&frame.rgb));
         assert_eq!(get("nope.png").await.unwrap().status(), 404);
     }
-    // Reported, not asserted: the shipped detector is trained on flooring sites only and this is an office
-    // site; with the default certainty product its office F1 is 0.015 (docs/results.md).
+    // The shipped detector on a site of its domain that it never saw: every new object is found (F1 on
+    // other domains: docs/results.md).
     eprintln!("{overlapping} of {} live frames have a mask overlapping the new objects", live.len());
+    assert_eq!(overlapping, live.len(), "some live frames got no mask on their new objects");
+    let mean_iou = ious.iter().sum::<f64>() / ious.len() as f64;
+    assert!(mean_iou >= 0.25, "mean IoU with the new objects {mean_iou:.3} (per frame {ious:?})");
+
+    // A frame without change: a registered reference sent as live at its own pose gets little or no mask.
+    let registered: Vec<_> = runs(RunKind::Reference)
+        .into_iter()
+        .filter(|(_, f)| {
+            live.iter().any(|(_, l)| (l.slam_pose.x - f.slam_pose.x).hypot(l.slam_pose.y - f.slam_pose.y) < 2.0)
+        })
+        .collect();
+    for (_, unchanged) in registered.iter().step_by((registered.len() / 3).max(1)) {
+        let (status, body) = detect(&server, unchanged, options.clone()).await;
+        assert_eq!(status, 201, "{body}");
+        let changed = body["changed_pixels"].as_u64().unwrap();
+        eprintln!("unchanged reference {}: {changed} changed pixels", unchanged.index);
+        assert!(changed < 640 * 480 / 100, "an unchanged frame got {changed} changed pixels");
+    }
     server.stop().await;
 }
 
@@ -189,9 +211,18 @@ async fn the_same_request_gives_the_same_answer_and_switches_change_what_they_sh
     assert!(!stage_names(&no_warp).iter().any(|s| s == "alignment" || s == "warp"));
     assert_ne!(no_warp["probability_png"], a["probability_png"]);
 
-    // Without the certainty product the confidence can only grow.
+    // Without the certainty product the confidence can only grow. The default is the model's
+    // (`changedet.uncertainty_product`), and each answer says which scoring and threshold it used.
+    let (_, product) = detect(&server, frame, with(json!({"uncertainty": true}))).await;
     let (_, no_uncertainty) = detect(&server, frame, with(json!({"uncertainty": false}))).await;
-    let (with_u, without_u) = (png_field(&a, "probability_png"), png_field(&no_uncertainty, "probability_png"));
+    assert_eq!(
+        (product["stages"]["uncertainty"].clone(), no_uncertainty["stages"]["uncertainty"].clone()),
+        (json!(true), json!(false))
+    );
+    let default_scoring = if a["stages"]["uncertainty"] == true { &product } else { &no_uncertainty };
+    assert_eq!(a["threshold"], default_scoring["threshold"]);
+    assert_eq!(a["probability_png"], default_scoring["probability_png"]);
+    let (with_u, without_u) = (png_field(&product, "probability_png"), png_field(&no_uncertainty, "probability_png"));
     assert!(with_u.pixels().zip(without_u.pixels()).all(|(p, q)| p[0] <= q[0].saturating_add(1)));
     assert!(with_u.pixels().zip(without_u.pixels()).any(|(p, q)| p[0] < q[0]));
 
@@ -454,7 +485,7 @@ async fn preprocess_writes_what_the_service_computes() {
     let args = changedet::preprocess::PreprocessArgs {
         data: dataset().1.root.clone(),
         out: out.path().to_path_buf(),
-        domains: vec![Domain::Office],
+        domains: vec![DOMAIN],
         sequence_half_length: Some(1),
         config: None,
         overwrite: false,
@@ -501,13 +532,13 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
     let args = changedet::eval::EvalArgs {
         data: dataset().1.root.clone(),
         grpc: format!("http://{}", server.grpc_addr),
-        domains: vec![Domain::Office],
+        domains: vec![DOMAIN],
         out: out.path().to_path_buf(),
         label: "check".into(),
         site_prefix: "eval".into(),
         no_warp: false,
         no_attention: false,
-        no_uncertainty: false,
+        uncertainty: None,
         polarity: None,
         sequence_half_length: Some(1),
         threshold: None,
@@ -517,8 +548,8 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
     tokio::task::spawn_blocking(move || changedet::eval::run(&first)).await.unwrap().unwrap();
     let report: Value = serde_json::from_slice(&std::fs::read(out.path().join("check.json")).unwrap()).unwrap();
     let live = runs(RunKind::Live);
-    let office = &report["domains"]["office"];
-    assert_eq!(office["frames"].as_u64().unwrap() + office["skipped"].as_u64().unwrap(), live.len() as u64);
+    let scored = &report["domains"][SITE];
+    assert_eq!(scored["frames"].as_u64().unwrap() + scored["skipped"].as_u64().unwrap(), live.len() as u64);
     // Every ground-truth pixel of a scored frame is either found or missed.
     for frame in report["frames"].as_array().unwrap() {
         let (_, entry) = live.iter().find(|(run, f)| *run == frame["run"] && f.index as u64 == frame["index"]).unwrap();
@@ -526,11 +557,18 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
         let counts = &frame["counts"];
         assert_eq!(counts["tp"].as_u64().unwrap() + counts["fn_"].as_u64().unwrap(), truth);
     }
-    assert!(std::fs::read_to_string(out.path().join("check.md")).unwrap().contains("| office |"));
+    assert_eq!(report["options"]["uncertainty"], Value::Null);
+    assert_eq!(report["options"]["sequence_half_length"], 1);
+    let md = std::fs::read_to_string(out.path().join("check.md")).unwrap();
+    assert!(md.contains(&format!("| {SITE} |")), "{md}");
+    assert!(md.contains("warp on, attention on, uncertainty product the model's, polarity the model's, T 1,"), "{md}");
     // A second run reuses the registered site.
-    let (_, site) = server.get_json("/v1/sites/eval-office").await;
+    let (_, site) = server.get_json(&format!("/v1/sites/eval-{SITE}")).await;
     let registered = site["reference_count"].as_u64().unwrap();
     tokio::task::spawn_blocking(move || changedet::eval::run(&args)).await.unwrap().unwrap();
-    assert_eq!(server.get_json("/v1/sites/eval-office").await.1["reference_count"].as_u64().unwrap(), registered);
+    assert_eq!(
+        server.get_json(&format!("/v1/sites/eval-{SITE}")).await.1["reference_count"].as_u64().unwrap(),
+        registered
+    );
     server.stop().await;
 }

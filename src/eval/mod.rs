@@ -60,9 +60,9 @@ pub struct EvalArgs {
     /// Switch off stage 2 (attention).
     #[arg(long)]
     pub no_attention: bool,
-    /// Switch off the product with the alignment certainty.
+    /// The product with the alignment certainty, `true` or `false` (default: the model's choice).
     #[arg(long)]
-    pub no_uncertainty: bool,
+    pub uncertainty: Option<bool>,
     /// Attention polarity (default: the model's).
     #[arg(long)]
     pub polarity: Option<String>,
@@ -101,12 +101,58 @@ struct DomainScore {
     p50_ms: f64,
 }
 
+/// The options a report was measured with, as the reader needs them: every
+/// stage switch spelled out, and `None` where the server's or model's default applied.
+#[derive(Debug, Serialize)]
+struct ReportOptions {
+    warp: bool,
+    attention: bool,
+    uncertainty: Option<bool>,
+    polarity: Option<String>,
+    sequence_half_length: Option<u32>,
+    threshold: Option<f32>,
+    max_frames: Option<usize>,
+}
+
+impl ReportOptions {
+    fn of(args: &EvalArgs) -> Self {
+        Self {
+            warp: !args.no_warp,
+            attention: !args.no_attention,
+            uncertainty: args.uncertainty,
+            polarity: args.polarity.clone(),
+            sequence_half_length: args.sequence_half_length,
+            threshold: args.threshold,
+            max_frames: args.max_frames,
+        }
+    }
+}
+
+impl std::fmt::Display for ReportOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let on = |b: bool| if b { "on" } else { "off" };
+        let or_default = |v: Option<String>, default: &str| v.unwrap_or_else(|| default.to_owned());
+        let uncertainty = self.uncertainty.map(|u| on(u).to_owned());
+        write!(
+            f,
+            "warp {}, attention {}, uncertainty product {}, polarity {}, T {}, threshold {}, frames per domain {}",
+            on(self.warp),
+            on(self.attention),
+            or_default(uncertainty, "the model's"),
+            or_default(self.polarity.clone(), "the model's"),
+            or_default(self.sequence_half_length.map(|t| t.to_string()), "the server's"),
+            or_default(self.threshold.map(|t| t.to_string()), "the model's"),
+            or_default(self.max_frames.map(|n| format!("at most {n}")), "all"),
+        )
+    }
+}
+
 #[derive(Debug, Serialize)]
 struct Report {
     label: String,
     data: PathBuf,
     data_seed: u64,
-    options: String,
+    options: ReportOptions,
     models: Vec<String>,
     domains: BTreeMap<String, DomainScore>,
     /// Pooled over every evaluated domain.
@@ -121,7 +167,7 @@ fn options(args: &EvalArgs) -> pb::DetectOptions {
             .map(|t| pb::PairingOptions { sequence_half_length: Some(t), ..Default::default() }),
         warp: args.no_warp.then_some(false),
         attention: args.no_attention.then_some(false),
-        uncertainty: args.no_uncertainty.then_some(false),
+        uncertainty: args.uncertainty,
         polarity: args.polarity.clone(),
         threshold: args.threshold,
         ..Default::default()
@@ -211,7 +257,7 @@ fn summarise(scores: &[&FrameScore], skipped: usize) -> DomainScore {
 
 fn markdown(report: &Report) -> String {
     let mut md = format!(
-        "# {}\n\nData: `{}` (seed {}); options: `{}`; models: {}\n\n| domain | frames | skipped | precision | recall | F1 | mean frame F1 | p50 ms |\n|---|---|---|---|---|---|---|---|\n",
+        "# {}\n\nData: `{}` (seed {}); options: {}; models: {}\n\n| domain | frames | skipped | precision | recall | F1 | mean frame F1 | p50 ms |\n|---|---|---|---|---|---|---|---|\n",
         report.label,
         report.data.display(),
         report.data_seed,
@@ -321,7 +367,7 @@ async fn evaluate(args: &EvalArgs) -> Result<()> {
         label: args.label.clone(),
         data: std::fs::canonicalize(&args.data)?,
         data_seed: ds.manifest.seed,
-        options: format!("{opts:?}"),
+        options: ReportOptions::of(args),
         models,
         all: summarise(&frames.iter().collect::<Vec<_>>(), skipped.values().sum()),
         domains: per_domain,

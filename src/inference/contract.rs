@@ -51,6 +51,28 @@ pub const CONTRACT_VERSION: &str = "1";
 /// Probability threshold when the model carries none.
 pub const DEFAULT_THRESHOLD: f32 = 0.5;
 
+/// How the service scores a detector's probability unless a request says otherwise: both choices are
+/// made on the model's validation data (training/changedet_training/train_detector.py) and carried in
+/// its metadata, so a model whose alignment certainty hides its changes can ship without the product.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scoring {
+    /// Multiply the probability by the alignment certainty (`changedet.uncertainty_product`; the paper's
+    /// Hadamard product, so on when the key is absent).
+    pub uncertainty_product: bool,
+    /// Threshold on probability × certainty (`changedet.threshold`; 0.5 when absent).
+    pub threshold: f32,
+    /// Threshold on the probability alone (`changedet.threshold_without_uncertainty`; `threshold` when
+    /// absent).
+    pub threshold_without_uncertainty: f32,
+}
+
+impl Scoring {
+    /// The threshold for a score with or without the uncertainty product.
+    pub fn threshold(&self, uncertainty_product: bool) -> f32 {
+        if uncertainty_product { self.threshold } else { self.threshold_without_uncertainty }
+    }
+}
+
 /// What the service needs to know to feed a checked patch descriptor.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DescriptorContract {
@@ -71,8 +93,8 @@ pub struct DetectorContract {
     pub attention_grid: (usize, usize),
     /// The polarity the model was trained with.
     pub polarity: Polarity,
-    /// Probability threshold chosen on validation data (`changedet.threshold`).
-    pub threshold: f32,
+    /// Default scoring, chosen on validation data.
+    pub scoring: Scoring,
 }
 
 /// Reads every `changedet.*` key of a session's metadata.
@@ -98,6 +120,38 @@ impl Checker {
             self.problems.push(format!("metadata {key} is missing"));
         }
         value
+    }
+
+    /// An optional probability in (0, 1); `Err` (and a problem) when present but not one.
+    fn optional_probability(&mut self, key: &str) -> Result<Option<f32>, ()> {
+        let Some(raw) = self.meta.get(key).cloned() else { return Ok(None) };
+        match raw.parse::<f32>() {
+            Ok(v) if v > 0.0 && v < 1.0 => Ok(Some(v)),
+            _ => {
+                self.problems.push(format!("{key} = {raw:?} is not a number in (0, 1)"));
+                Err(())
+            }
+        }
+    }
+
+    /// The detector's default scoring (see [`Scoring`] for the keys and their defaults).
+    fn scoring(&mut self) -> Option<Scoring> {
+        let threshold = self.optional_probability("changedet.threshold");
+        let without = self.optional_probability("changedet.threshold_without_uncertainty");
+        let product = match self.meta.get("changedet.uncertainty_product").map(String::as_str) {
+            None | Some("true") => Ok(true),
+            Some("false") => Ok(false),
+            Some(other) => {
+                self.problems.push(format!("changedet.uncertainty_product = {other:?} is not true or false"));
+                Err(())
+            }
+        };
+        let threshold = threshold.ok()?.unwrap_or(DEFAULT_THRESHOLD);
+        Some(Scoring {
+            uncertainty_product: product.ok()?,
+            threshold,
+            threshold_without_uncertainty: without.ok()?.unwrap_or(threshold),
+        })
     }
 
     fn number(&mut self, key: &str) -> Option<usize> {
@@ -229,27 +283,68 @@ pub fn check_detector(session: &Session) -> Result<DetectorContract, Vec<String>
         }
         parsed
     });
-    let threshold = match c.meta.get("changedet.threshold").cloned() {
-        None => Some(DEFAULT_THRESHOLD),
-        Some(t) => match t.parse::<f32>() {
-            Ok(v) if v > 0.0 && v < 1.0 => Some(v),
-            _ => {
-                c.problems.push(format!("changedet.threshold = {t:?} is not a number in (0, 1)"));
-                None
-            }
-        },
-    };
+    let scoring = c.scoring();
     for name in ["live", "reference"] {
         c.tensor("input", name, outlet(session.inputs(), name), [None, Some(3), h, w]);
     }
     let (gr, gc) = grid.map_or((None, None), |(r, k): (usize, usize)| (Some(r as i64), Some(k as i64)));
     c.tensor("input", "attention", outlet(session.inputs(), "attention"), [None, Some(1), gr, gc]);
     c.tensor("output", kind.output(), outlet(session.outputs(), kind.output()), [None, Some(1), h, w]);
-    let contract = match (width, height, grid, polarity, threshold) {
-        (Some(w), Some(h), Some(attention_grid), Some(polarity), Some(threshold)) => {
-            Some(DetectorContract { input: (w, h), attention_grid, polarity, threshold })
+    let contract = match (width, height, grid, polarity, scoring) {
+        (Some(w), Some(h), Some(attention_grid), Some(polarity), Some(scoring)) => {
+            Some(DetectorContract { input: (w, h), attention_grid, polarity, scoring })
         }
         _ => None,
     };
     finish(c, contract)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scoring(pairs: &[(&str, &str)]) -> (Option<Scoring>, Vec<String>) {
+        let meta = pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        let mut c = Checker { meta, problems: Vec::new() };
+        (c.scoring(), c.problems)
+    }
+
+    #[test]
+    fn a_detector_without_scoring_keys_gets_the_papers_product_at_one_half() {
+        let (s, problems) = scoring(&[]);
+        assert!(problems.is_empty());
+        let s = s.unwrap();
+        assert!(s.uncertainty_product);
+        assert_eq!((s.threshold(true), s.threshold(false)), (DEFAULT_THRESHOLD, DEFAULT_THRESHOLD));
+    }
+
+    #[test]
+    fn validation_can_choose_the_probability_alone_with_its_own_threshold() {
+        let (s, problems) = scoring(&[
+            ("changedet.threshold", "0.02"),
+            ("changedet.threshold_without_uncertainty", "0.9"),
+            ("changedet.uncertainty_product", "false"),
+        ]);
+        assert!(problems.is_empty());
+        let s = s.unwrap();
+        assert!(!s.uncertainty_product);
+        assert_eq!((s.threshold(true), s.threshold(false)), (0.02, 0.9));
+        // One threshold serves both scorings when only it is given.
+        let (s, _) = scoring(&[("changedet.threshold", "0.3")]);
+        assert_eq!(s.unwrap().threshold(false), 0.3);
+    }
+
+    #[test]
+    fn malformed_scoring_keys_are_each_named() {
+        let (s, problems) = scoring(&[
+            ("changedet.threshold", "1.5"),
+            ("changedet.threshold_without_uncertainty", "x"),
+            ("changedet.uncertainty_product", "yes"),
+        ]);
+        assert!(s.is_none());
+        assert_eq!(problems.len(), 3, "{problems:?}");
+        assert!(problems[0].contains("changedet.threshold = \"1.5\""), "{problems:?}");
+        assert!(problems[1].contains("changedet.threshold_without_uncertainty"), "{problems:?}");
+        assert!(problems[2].contains("is not true or false"), "{problems:?}");
+    }
 }

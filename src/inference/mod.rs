@@ -13,6 +13,6 @@ mod models;
 mod pool;
 mod runtime;
 
-pub use contract::{CONTRACT_VERSION, DEFAULT_THRESHOLD, ModelKind};
+pub use contract::{CONTRACT_VERSION, DEFAULT_THRESHOLD, ModelKind, Scoring};
 pub use models::{ChangeDetector, ModelInfo, Models, PatchDescriptor};
 pub use runtime::{RuntimeInfo, init_runtime};

@@ -12,7 +12,9 @@ use ort::session::Session;
 use ort::value::Tensor;
 use sha2::{Digest, Sha256};
 
-use super::contract::{DescriptorContract, DetectorContract, ModelKind, check_descriptor, check_detector, metadata};
+use super::contract::{
+    DescriptorContract, DetectorContract, ModelKind, Scoring, check_descriptor, check_detector, metadata,
+};
 use super::pool::SessionPool;
 use super::runtime::environment;
 use crate::config::InferenceConfig;
@@ -141,7 +143,7 @@ pub struct ChangeDetector {
     input: (usize, usize),
     attention_grid: (usize, usize),
     polarity: Polarity,
-    threshold: f32,
+    scoring: Scoring,
 }
 
 impl ChangeDetector {
@@ -160,9 +162,9 @@ impl ChangeDetector {
         self.polarity
     }
 
-    /// Threshold chosen on validation data.
-    pub fn threshold(&self) -> f32 {
-        self.threshold
+    /// Default scoring (uncertainty product and thresholds), chosen on validation data.
+    pub fn scoring(&self) -> Scoring {
+        self.scoring
     }
 
     /// Change probability at the model's input size. `live` and `reference` (already warped) are resized to
@@ -222,8 +224,8 @@ impl Models {
                 let key = "inference.detector_model";
                 let (loaded, contract) =
                     load(key, &config.detector_model, ModelKind::ChangeDetector, check_detector, config)?;
-                let DetectorContract { input, attention_grid, polarity, threshold } = contract;
-                Ok::<_, String>(ChangeDetector { loaded, input, attention_grid, polarity, threshold })
+                let DetectorContract { input, attention_grid, polarity, scoring } = contract;
+                Ok::<_, String>(ChangeDetector { loaded, input, attention_grid, polarity, scoring })
             })
             .transpose()?;
         Ok(Self { descriptor, detector })

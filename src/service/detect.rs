@@ -32,11 +32,12 @@ pub struct DetectOptions {
     pub warp: Option<bool>,
     /// Stage 2 (attention mask); default on.
     pub attention: Option<bool>,
-    /// Stage 4's product with the alignment certainty; default on.
+    /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
+    /// chosen on its validation data; on when the model does not say).
     pub uncertainty: Option<bool>,
     /// Attention polarity; default: the one the model was trained with.
     pub polarity: Option<Polarity>,
-    /// Threshold on the change confidence, in (0, 1); default: the model's.
+    /// Threshold on the change confidence, in (0, 1); default: the model's for the scoring in use.
     pub threshold: Option<f32>,
     /// Smallest region kept, pixels (default 16).
     pub min_region_area_px: Option<u32>,
@@ -147,13 +148,13 @@ impl Service {
         let stages = StageSwitches {
             warp: options.warp.unwrap_or(true),
             attention: options.attention.unwrap_or(true),
-            uncertainty: options.uncertainty.unwrap_or(true),
+            uncertainty: options.uncertainty.unwrap_or(detector.scoring().uncertainty_product),
         };
         let polarity = if stages.attention { options.polarity.unwrap_or(detector.polarity()) } else { Polarity::None };
         let settings = Settings {
             stages: StageSwitches { attention: polarity != Polarity::None, ..stages },
             polarity,
-            threshold: options.threshold.unwrap_or(detector.threshold()),
+            threshold: options.threshold.unwrap_or(detector.scoring().threshold(stages.uncertainty)),
             min_region_area: options.min_region_area_px.unwrap_or(DEFAULT_MIN_REGION_AREA) as usize,
             matched,
         };

@@ -124,6 +124,31 @@ def _load_weights(model: torch.nn.Module, checkpoint: Path) -> dict:
     return state.get("extra", {})
 
 
+def detector_scoring(args: argparse.Namespace, val: dict) -> dict[str, str]:
+    """The detector's default scoring metadata: the command line's values, else the validation's
+    (``train_detector.pixel_metrics``: ``with_uncertainty`` / ``without_uncertainty`` when it measured both,
+    else one ``threshold``). Keys left out fall back to the service's defaults (product on, 0.5)."""
+    measured_both = "with_uncertainty" in val
+    product_threshold = val["with_uncertainty"]["threshold"] if measured_both else val.get("threshold")
+    values = {
+        "changedet.threshold": args.threshold if args.threshold is not None else product_threshold,
+        "changedet.threshold_without_uncertainty": args.threshold_without_uncertainty
+        if args.threshold_without_uncertainty is not None
+        else (val["without_uncertainty"]["threshold"] if measured_both else None),
+    }
+    out = {}
+    for key, value in values.items():
+        if value is None:
+            continue
+        if not 0 < value < 1:
+            raise SystemExit(f"{key} must be in (0, 1), got {value}")
+        out[key] = str(value)
+    product = args.uncertainty_product or (str(val["uncertainty_product"]).lower() if measured_both else None)
+    if product is not None:
+        out["changedet.uncertainty_product"] = product
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Export a trained model to ONNX with changedet metadata")
     p.add_argument("kind", choices=["descriptor", "detector"])
@@ -136,20 +161,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--threshold", type=float, help="changedet.threshold (default: the validation threshold in --metrics, if any)"
     )
+    p.add_argument(
+        "--threshold-without-uncertainty",
+        type=float,
+        help="changedet.threshold_without_uncertainty (default: from --metrics, if it measured both scorings)",
+    )
+    p.add_argument(
+        "--uncertainty-product",
+        choices=["true", "false"],
+        help="changedet.uncertainty_product (default: the scoring --metrics chose, if any)",
+    )
     args = p.parse_args(argv)
 
     model = PatchDescriptor() if args.kind == "descriptor" else DETECTORS[args.arch]()
     info = _load_weights(model, args.checkpoint)
     extra = {"changedet.training": args.training or json.dumps(info, sort_keys=True)}
-    threshold = args.threshold
     if args.metrics:
         metrics = json.loads(args.metrics.read_text())
         extra["changedet.metrics"] = json.dumps(metrics, sort_keys=True)
-        threshold = threshold if threshold is not None else metrics.get("val", {}).get("threshold")
-    if threshold is not None and args.kind == "detector":
-        if not 0 < threshold < 1:
-            raise SystemExit(f"--threshold must be in (0, 1), got {threshold}")
-        extra["changedet.threshold"] = str(threshold)
+    if args.kind == "detector":
+        extra.update(detector_scoring(args, metrics.get("val", {}) if args.metrics else {}))
     if args.kind == "descriptor":
         inputs = export_descriptor(model, args.out, extra)
     else:

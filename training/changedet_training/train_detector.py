@@ -6,9 +6,10 @@ What the shipped detector uses on top (``losses.py`` and ``data/crops.py`` say w
 ``--crop`` (aligned random crops, more steps per CPU-minute) and ``--lr-schedule cosine`` (decay to 0 by the
 last step, computed from the step so a resumed run continues it). Seeded; the run directory holds a
 resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel precision/recall/F1 on the
-validation run at 0.5 and at the threshold of 0.01–0.95 that maximises F1 there, scored as the service
-scores (probability × alignment certainty for the pipeline source) (the threshold the export records as
-``changedet.threshold``; test sites never choose it).
+validation run at 0.5 and at the threshold of 0.01–0.95 that maximises F1 there, scored both ways the
+service can score (probability × alignment certainty, and probability alone, for the pipeline source; see
+``pixel_metrics``): the export records the better scoring as ``changedet.uncertainty_product`` and each
+scoring's threshold; test sites never choose them.
 
 Two data sources:
 
@@ -96,26 +97,39 @@ def _prf(tp: int, fp: int, fn: int) -> dict[str, float]:
 def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, certainty=None) -> dict:
     """Pooled pixel precision/recall/F1 at 0.5 and at the F1-maximising threshold of ``THRESHOLDS``.
 
-    With ``certainty`` (samples → [N,H,W] of 1 − u) the score is what the service thresholds, the
-    probability times the alignment certainty, so the chosen threshold is the one the service needs."""
-    counts = {t: [0, 0, 0] for t in THRESHOLDS}
+    With ``certainty`` (samples → [N,H,W] of 1 − u) both scores the service can threshold are measured: the
+    probability times the alignment certainty (``with_uncertainty``, the paper's product) and the
+    probability alone (``without_uncertainty``), each at its own best threshold. The one with the higher F1
+    there becomes the model's default (``uncertainty_product``), and the top-level ``threshold`` /
+    ``at_threshold`` are its figures: validation chooses the scoring as it chooses the threshold."""
+    scorings = ["with_uncertainty", "without_uncertainty"] if certainty is not None else ["probability"]
+    counts = {name: {t: [0, 0, 0] for t in THRESHOLDS} for name in scorings}
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
             live, ref, att, mask = collate(samples[i : i + batch])
             prob = model(live, ref, att)[:, 0]
+            scores = {"probability": prob, "without_uncertainty": prob}
             if certainty is not None:
-                prob = prob * certainty(samples[i : i + batch])
+                scores["with_uncertainty"] = prob * certainty(samples[i : i + batch])
             truth = mask.bool()
-            for t, c in counts.items():
-                pred = prob >= t
-                c[0] += int((pred & truth).sum())
-                c[1] += int((pred & ~truth).sum())
-                c[2] += int((~pred & truth).sum())
+            for name, by_threshold in counts.items():
+                for t, c in by_threshold.items():
+                    pred = scores[name] >= t
+                    c[0] += int((pred & truth).sum())
+                    c[1] += int((pred & ~truth).sum())
+                    c[2] += int((~pred & truth).sum())
     model.train()
-    scores = {t: _prf(*c) for t, c in counts.items()}
-    best = max(THRESHOLDS, key=lambda t: scores[t]["f1"])
-    return {**scores[0.5], "threshold": best, "at_threshold": scores[best], "frames": len(samples)}
+    measured = {}
+    for name, by_threshold in counts.items():
+        prf = {t: _prf(*c) for t, c in by_threshold.items()}
+        best = max(THRESHOLDS, key=lambda t: prf[t]["f1"])
+        measured[name] = {**prf[0.5], "threshold": best, "at_threshold": prf[best]}
+    if certainty is None:
+        return {**measured["probability"], "frames": len(samples)}
+    product = measured["with_uncertainty"]["at_threshold"]["f1"] >= measured["without_uncertainty"]["at_threshold"]["f1"]
+    chosen = measured["with_uncertainty" if product else "without_uncertainty"]
+    return {**chosen, **measured, "uncertainty_product": product, "frames": len(samples)}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -5,7 +5,9 @@ import pytest
 import torch
 from torch import nn
 
-from changedet_training.export import export_descriptor, export_detector, parity
+import argparse
+
+from changedet_training.export import detector_scoring, export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import CONFIG as LITE
 from changedet_training.models.cscdnet_lite import cscdnet_lite
@@ -81,3 +83,27 @@ def test_attention_resize_agrees_with_onnxruntime_at_the_faithful_size(tmp_path)
 @pytest.mark.slow
 def test_faithful_detector_export_contract_and_parity(tmp_path):
     check_detector(cscdnet().eval(), tmp_path / "cscdnet.onnx")
+
+
+def test_detector_scoring_comes_from_validation_unless_the_command_line_says_otherwise():
+    cli = lambda **kw: argparse.Namespace(
+        **{"threshold": None, "threshold_without_uncertainty": None, "uncertainty_product": None, **kw}
+    )
+    val = {
+        "threshold": 0.9,
+        "uncertainty_product": False,
+        "with_uncertainty": {"threshold": 0.02},
+        "without_uncertainty": {"threshold": 0.9},
+    }
+    assert detector_scoring(cli(), val) == {
+        "changedet.threshold": "0.02",
+        "changedet.threshold_without_uncertainty": "0.9",
+        "changedet.uncertainty_product": "false",
+    }
+    assert detector_scoring(cli(threshold=0.3, uncertainty_product="true"), val)["changedet.threshold"] == "0.3"
+    assert detector_scoring(cli(threshold=0.3, uncertainty_product="true"), val)["changedet.uncertainty_product"] == "true"
+    # One scoring measured (GT-flow source), or no metrics: only what is known is written.
+    assert detector_scoring(cli(), {"threshold": 0.4}) == {"changedet.threshold": "0.4"}
+    assert detector_scoring(cli(), {}) == {}
+    with pytest.raises(SystemExit, match="threshold_without_uncertainty must be in"):
+        detector_scoring(cli(threshold_without_uncertainty=1.5), val)

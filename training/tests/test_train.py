@@ -126,8 +126,11 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     shipped_recipe = ["--change-weight", "auto", "--dice", "1", "--crop", "192x256", "--lr-schedule", "cosine"]
     train_detector.main(args + shipped_recipe + ["--run", str(run), "--batch", "1", "--steps", "2", "--val-run", "live01"])
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["val"]["frames"] == 1
-    assert metrics["val"]["threshold"] in train_detector.THRESHOLDS
+    val = metrics["val"]
+    assert val["frames"] == 1 and isinstance(val["uncertainty_product"], bool)
+    chosen = val["with_uncertainty" if val["uncertainty_product"] else "without_uncertainty"]
+    assert val["threshold"] == chosen["threshold"] and val["threshold"] in train_detector.THRESHOLDS
+    assert val["without_uncertainty"]["threshold"] in train_detector.THRESHOLDS
     info = torch.load(run / "last.pt", weights_only=False)["extra"]
     assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")
     assert 0 < info["loss"]["change_fraction"] < 1 and info["loss"]["change_weight"] > 1
@@ -142,3 +145,58 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert json.loads((multi / "metrics.json").read_text())["val"]["frames"] == 3
     info = torch.load(multi / "last.pt", weights_only=False)["extra"]
     assert info["val_run"] is None and info["val_data"] == str(tiny_dataset) and len(info["data"]) == 2
+
+
+def test_validation_chooses_the_scoring_as_well_as_the_threshold():
+    """When the alignment certainty is low exactly on the changes, the product hides them: validation
+    must then choose the probability alone, with its own threshold."""
+    truth = torch.zeros(2, 8, 8)
+    truth[:, 2:5, 2:5] = 1
+
+    class Oracle(torch.nn.Module):
+        def forward(self, live, ref, att):
+            return (0.1 + 0.8 * truth[: live.shape[0]]).unsqueeze(1)
+
+    samples = [0, 1]
+    collate = lambda batch: (torch.zeros(len(batch), 3, 8, 8), None, None, truth[: len(batch)])
+    blind_on_change = lambda batch: 1 - truth[: len(batch)]
+    val = train_detector.pixel_metrics(Oracle(), samples, 2, collate, blind_on_change)
+    assert val["uncertainty_product"] is False
+    assert val["without_uncertainty"]["at_threshold"]["f1"] == 1.0
+    assert val["with_uncertainty"]["at_threshold"]["f1"] == 0.0
+    assert val["threshold"] == val["without_uncertainty"]["threshold"] == 0.15
+    # Certain everywhere: both scorings agree and the product (the paper's) is kept.
+    val = train_detector.pixel_metrics(Oracle(), samples, 2, collate, lambda b: torch.ones(len(b), 8, 8))
+    assert val["uncertainty_product"] is True and val["threshold"] == val["with_uncertainty"]["threshold"]
+    # Without a certainty (the GT-flow source) there is one scoring.
+    val = train_detector.pixel_metrics(Oracle(), samples, 2, collate)
+    assert "uncertainty_product" not in val and val["at_threshold"]["f1"] == 1.0
+
+
+def test_rescore_rewrites_the_scoring_of_an_exported_detector_and_keeps_its_weights(tiny_dataset, tmp_path):
+    import numpy as np
+    import onnx
+    import onnxruntime as ort
+
+    from changedet_training import rescore
+    from changedet_training.export import export_detector
+    from changedet_training.models.cscdnet_lite import cscdnet_lite
+
+    pre = tmp_path / "pre"
+    fake_preprocess(tiny_dataset, pre)
+    torch.manual_seed(0)
+    model, rescored = tmp_path / "det.onnx", tmp_path / "det-rescored.onnx"
+    trained = {"changedet.metrics": json.dumps({"steps": 7, "val": {"threshold": 0.4}}), "changedet.threshold": "0.4"}
+    inputs = export_detector(cscdnet_lite(), model, "unexplained", trained)
+    metrics = rescore.rescore(model, pre, ["flooring"], rescored, batch=2, threads=1)
+
+    meta = {p.key: p.value for p in onnx.load(str(rescored)).metadata_props}
+    assert meta["changedet.uncertainty_product"] == str(metrics["val"]["uncertainty_product"]).lower()
+    assert float(meta["changedet.threshold"]) == metrics["val"]["with_uncertainty"]["threshold"]
+    assert float(meta["changedet.threshold_without_uncertainty"]) == metrics["val"]["without_uncertainty"]["threshold"]
+    stored = json.loads(meta["changedet.metrics"])
+    assert stored["steps"] == 7 and stored["val"]["frames"] == 3 and stored["rescored"]["val_data"] == str(tiny_dataset)
+    assert meta["changedet.polarity"] == "unexplained" and meta["changedet.kind"] == "change_detector"
+    feeds = {k: v.numpy() for k, v in inputs.items()}
+    run = lambda path: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    assert np.array_equal(run(model), run(rescored))
