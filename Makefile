@@ -63,6 +63,7 @@ bench: $(ORT_LIB) ## Benchmarks: pairing, rendering, detection stages (criterion
 	$(CARGO) bench --bench pairing
 	$(CARGO) bench --bench sim_render
 	$(CARGO) bench --bench pipeline
+	$(CARGO) bench --bench ransac
 	bash benches/registration_load.sh
 	bash benches/detection_load.sh
 

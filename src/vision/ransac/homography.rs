@@ -1,8 +1,10 @@
 //! Planar homographies: normalised DLT fit and transfer error.
 //!
 //! The aligner's global prior and the attention stage's geometric verification both fit a homography to
-//! matched points; the DLT on Hartley-normalised points is the standard linear estimator, exact on four
-//! points and least-squares on all inliers for the final refit.
+//! matched points; the DLT on Hartley-normalised points is the standard linear estimator, least-squares on
+//! all inliers for the refits. A minimal sample of four points has one exact solution, which RANSAC needs
+//! hundreds of times per reference: it is solved directly as the 8×8 linear system with `h₃₃ = 1`
+//! ([`Homography::fit_four`]) instead of by the 9×9 eigen-decomposition of the DLT.
 
 use super::normalize::{Normal9, accumulate, hartley, mat3, null_vector};
 use super::{Correspondence, Model};
@@ -73,6 +75,51 @@ impl Homography {
     }
 }
 
+impl Homography {
+    /// The exact homography through four correspondences (normalised, then the 8×8 system with `h₃₃ = 1`
+    /// solved by Gaussian elimination with partial pivoting); `None` when the system is singular (three
+    /// collinear points, or the points' centroid mapped to infinity, which no camera pair does).
+    pub fn fit_four(sample: &[Correspondence; 4]) -> Option<Self> {
+        let (tf, pf) = hartley(sample.iter().map(|c| c.from));
+        let (tt, pt) = hartley(sample.iter().map(|c| c.to));
+        let mut a = [[0.0f64; 9]; 8];
+        for (i, (p, q)) in pf.iter().zip(&pt).enumerate() {
+            let (x, y, u, v) = (p[0], p[1], q[0], q[1]);
+            a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
+            a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+        }
+        let h = solve8(a)?;
+        let hn = mat3(&[h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0]);
+        Some(Self(tt.try_inverse()? * hn * tf).normalized())
+    }
+}
+
+/// Solves the 8×8 system whose augmented rows are `a` (last column = right-hand side).
+fn solve8(mut a: [[f64; 9]; 8]) -> Option<[f64; 8]> {
+    for col in 0..8 {
+        let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        // Normalised coordinates are O(1), so an absolute tolerance separates singular from regular.
+        if a[pivot][col].abs() < 1e-10 {
+            return None;
+        }
+        a.swap(col, pivot);
+        let (upper, lower) = a.split_at_mut(col + 1);
+        let pivot_row = &upper[col];
+        for row in lower {
+            let f = row[col] / pivot_row[col];
+            for (x, p) in row[col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= f * p;
+            }
+        }
+    }
+    let mut h = [0.0; 8];
+    for row in (0..8).rev() {
+        let known: f64 = (row + 1..8).map(|k| a[row][k] * h[k]).sum();
+        h[row] = (a[row][8] - known) / a[row][row];
+    }
+    Some(h)
+}
+
 /// Forward transfer error `|H · from − to|` in pixels (infinite when `from` maps to infinity).
 pub fn transfer_error(h: &Homography, c: &Correspondence) -> f64 {
     match h.apply(c.from) {
@@ -115,14 +162,28 @@ impl Model for Homography {
     const SAMPLE_SIZE: usize = 4;
 
     fn fit(matches: &[Correspondence]) -> Option<Self> {
-        if matches.len() == Self::SAMPLE_SIZE && has_collinear_triple(matches) {
-            return None;
+        match <&[Correspondence; 4]>::try_from(matches) {
+            Ok(_) if has_collinear_triple(matches) => None,
+            Ok(sample) => Self::fit_four(sample),
+            Err(_) => Self::fit_dlt(matches),
         }
-        Self::fit_dlt(matches)
     }
 
     fn error(&self, c: &Correspondence) -> f64 {
         transfer_error(self, c)
+    }
+
+    #[inline]
+    fn squared_error(&self, c: &Correspondence) -> f64 {
+        let (m, p) = (&self.0, c.from);
+        let w = m[(2, 0)] * p[0] + m[(2, 1)] * p[1] + m[(2, 2)];
+        if w.abs() < 1e-12 {
+            return f64::INFINITY;
+        }
+        let inv = 1.0 / w;
+        let dx = (m[(0, 0)] * p[0] + m[(0, 1)] * p[1] + m[(0, 2)]) * inv - c.to[0];
+        let dy = (m[(1, 0)] * p[0] + m[(1, 1)] * p[1] + m[(1, 2)]) * inv - c.to[1];
+        dx * dx + dy * dy
     }
 }
 
@@ -145,6 +206,36 @@ mod tests {
         }
         let inv = est.inverse().unwrap();
         assert!(symmetric_transfer_error(&est, &inv, &m[0]) < 1e-6);
+    }
+
+    #[test]
+    fn the_four_point_solver_agrees_with_the_dlt() {
+        let h = Homography(Matrix3::new(0.9, -0.08, 30.0, 0.06, 1.05, -12.0, -2e-4, 1e-4, 1.0));
+        for pts in [
+            [[10.0, 20.0], [600.0, 30.0], [580.0, 450.0], [40.0, 470.0]],
+            [[300.0, 200.0], [330.0, 205.0], [320.0, 260.0], [290.0, 250.0]],
+        ] {
+            let m: [Correspondence; 4] = pts.map(|p| corr(&h, p));
+            let (four, dlt) = (Homography::fit_four(&m).unwrap(), Homography::fit_dlt(&m).unwrap());
+            assert!((four.0 - dlt.0).norm() < 1e-8, "{four:?} vs {dlt:?}");
+            assert!((four.0 - h.0).norm() < 1e-8);
+        }
+        // Three collinear points leave the system singular.
+        let line = [[0.0, 0.0], [10.0, 10.0], [20.0, 20.0], [5.0, 40.0]].map(|p| corr(&h, p));
+        assert!(Homography::fit_four(&line).is_none());
+    }
+
+    #[test]
+    fn the_squared_error_is_the_square_of_the_transfer_error() {
+        let h = Homography(Matrix3::new(0.9, -0.08, 30.0, 0.06, 1.05, -12.0, -2e-4, 1e-4, 1.0));
+        for (from, to) in [([10.0, 20.0], [40.0, 5.0]), ([600.0, 400.0], [580.0, 420.0])] {
+            let c = Correspondence { from, to };
+            assert!((h.squared_error(&c) - transfer_error(&h, &c).powi(2)).abs() < 1e-9);
+        }
+        // A point on the line at infinity.
+        let at_infinity = Homography(Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0));
+        let c = Correspondence { from: [0.0, 5.0], to: [0.0, 0.0] };
+        assert_eq!((at_infinity.squared_error(&c), transfer_error(&at_infinity, &c)), (f64::INFINITY, f64::INFINITY));
     }
 
     #[test]

@@ -40,6 +40,13 @@ pub trait Model: Sized {
     fn fit(matches: &[Correspondence]) -> Option<Self>;
     /// Residual of one match in pixels.
     fn error(&self, c: &Correspondence) -> f64;
+    /// Its square (infinite where the residual is undefined): what the scoring loop needs, which a model
+    /// can compute without the square root.
+    #[inline]
+    fn squared_error(&self, c: &Correspondence) -> f64 {
+        let e = self.error(c);
+        if e.is_finite() { e * e } else { f64::INFINITY }
+    }
 }
 
 /// RANSAC settings.
@@ -89,27 +96,23 @@ fn required_iterations(inlier_ratio: f64, s: usize, confidence: f64) -> usize {
     n.ceil().max(1.0) as usize
 }
 
-/// Inlier mask, count and MSAC cost of `model` on `matches`.
-fn score<M: Model>(model: &M, matches: &[Correspondence], t: f64) -> (Vec<bool>, usize, f64) {
+/// Inlier count and MSAC cost of `model` on `matches`: the inner loop of the search, so it allocates
+/// nothing; [`inlier_mask`] gives the inliers of the one model that is returned.
+fn score<M: Model>(model: &M, matches: &[Correspondence], t: f64) -> (usize, f64) {
     let t2 = t * t;
-    let mut cost = 0.0;
-    let mut n = 0;
-    let mask = matches
-        .iter()
-        .map(|c| {
-            let e = model.error(c);
-            let e2 = if e.is_finite() { e * e } else { f64::INFINITY };
-            cost += e2.min(t2);
-            let inlier = e2 < t2;
-            n += usize::from(inlier);
-            inlier
-        })
-        .collect();
-    (mask, n, cost)
+    matches.iter().fold((0, 0.0), |(n, cost), c| {
+        let e2 = model.squared_error(c);
+        (n + usize::from(e2 < t2), cost + e2.min(t2))
+    })
 }
 
-/// A model with its inlier mask, inlier count and MSAC cost.
-type Scored<M> = (M, Vec<bool>, usize, f64);
+/// Per match, whether it is an inlier of `model` (the same test as [`score`]).
+fn inlier_mask<M: Model>(model: &M, matches: &[Correspondence], t: f64) -> Vec<bool> {
+    matches.iter().map(|c| model.squared_error(c) < t * t).collect()
+}
+
+/// A model with its inlier count and MSAC cost.
+type Scored<M> = (M, usize, f64);
 
 /// Refits on the matches near `start` while that lowers the MSAC cost (LO-RANSAC's inner step, Chum et al.
 /// 2003): a minimal sample of noisy points gives a rough model whose inlier set misses the true inliers at
@@ -119,9 +122,9 @@ fn local_optimisation<M: Model>(matches: &[Correspondence], t: f64, start: Score
     for widen in [3.0, 2.0, 1.5, 1.0, 1.0] {
         let near: Vec<Correspondence> = matches.iter().filter(|c| cur.0.error(c) < widen * t).copied().collect();
         let Some(refit) = M::fit(&near) else { break };
-        let (mask, n, cost) = score(&refit, matches, t);
-        if cost < cur.3 {
-            cur = (refit, mask, n, cost);
+        let (n, cost) = score(&refit, matches, t);
+        if cost < cur.2 {
+            cur = (refit, n, cost);
         } else if widen == 1.0 {
             break;
         }
@@ -147,30 +150,32 @@ pub fn ransac<M: Model>(matches: &[Correspondence], config: &RansacConfig) -> Re
         sample.clear();
         sample.extend(rand::seq::index::sample(&mut rng, matches.len(), s).into_iter().map(|i| matches[i]));
         let Some(model) = M::fit(&sample) else { continue };
-        let (mask, n, cost) = score(&model, matches, t);
+        let (n, cost) = score(&model, matches, t);
         // Noisy minimal samples of good matches often score a little worse than the best so far; local
         // optimisation of those near-best candidates too finds the right basin far more reliably. Only
         // candidates with a usable inlier count qualify: where no model has consensus (a reference that
         // does not overlap the live view), every sample is "near" the poor best and optimising them all
         // multiplied the cost of a hopeless search several times over.
-        if best.as_ref().is_none_or(|b| cost < b.3 || (n >= needed && 5 * n >= 4 * b.2)) {
-            let improved = local_optimisation(matches, t, (model, mask, n, cost));
-            if best.as_ref().is_none_or(|b| improved.3 < b.3) {
-                budget = required_iterations(improved.2 as f64 / matches.len() as f64, s, config.confidence);
+        if best.as_ref().is_none_or(|b| cost < b.2 || (n >= needed && 5 * n >= 4 * b.1)) {
+            let improved = local_optimisation(matches, t, (model, n, cost));
+            if best.as_ref().is_none_or(|b| improved.2 < b.2) {
+                budget = required_iterations(improved.1 as f64 / matches.len() as f64, s, config.confidence);
                 best = Some(improved);
             }
         }
     }
-    let Some((mut model, mut mask, mut n, _)) = best else {
+    let Some((mut model, mut n, _)) = best else {
         return Err(VisionError::NoConsensus { inliers: 0, needed });
     };
+    let mut mask = inlier_mask(&model, matches, t);
     // The final least-squares fit on all inliers: a sample's model can score slightly better on the noisy
     // matches themselves, but the refit is the better estimate of the true geometry.
     let inl: Vec<Correspondence> = matches.iter().zip(&mask).filter(|(_, k)| **k).map(|(c, _)| *c).collect();
     if let Some(refit) = M::fit(&inl) {
-        let (m2, n2, _) = score(&refit, matches, t);
+        let (n2, _) = score(&refit, matches, t);
         if n2 + n / 50 >= n {
-            (model, mask, n) = (refit, m2, n2);
+            mask = inlier_mask(&refit, matches, t);
+            (model, n) = (refit, n2);
         }
     }
     if n < needed {
