@@ -47,18 +47,23 @@ fn file(rel: &str) -> Vec<u8> {
     std::fs::read(dataset().1.root.join(rel)).unwrap()
 }
 
-/// Registers the references within 2 m of any live frame.
+/// The references within 2 m of any live frame: the ones the tests register.
+fn references_near_live() -> Vec<(String, FrameEntry)> {
+    let live = runs(RunKind::Live);
+    let near = |f: &FrameEntry| {
+        live.iter().any(|(_, l)| (l.slam_pose.x - f.slam_pose.x).hypot(l.slam_pose.y - f.slam_pose.y) < 2.0)
+    };
+    runs(RunKind::Reference).into_iter().filter(|(_, f)| near(f)).collect()
+}
+
+/// Registers [`references_near_live`].
 async fn register_references(server: &TestServer) {
     server.create_site(SITE).await;
-    let live = runs(RunKind::Live);
-    for (run, f) in runs(RunKind::Reference) {
-        let near = live.iter().any(|(_, l)| (l.slam_pose.x - f.slam_pose.x).hypot(l.slam_pose.y - f.slam_pose.y) < 2.0);
-        if near {
-            let p = f.slam_pose;
-            let meta = common::metadata(&run, f.index as u64, p.x, p.y, p.yaw);
-            let (status, body) = server.register(SITE, meta, file(&f.rgb)).await;
-            assert_eq!(status, 201, "{body}");
-        }
+    for (run, f) in references_near_live() {
+        let p = f.slam_pose;
+        let meta = common::metadata(&run, f.index as u64, p.x, p.y, p.yaw);
+        let (status, body) = server.register(SITE, meta, file(&f.rgb)).await;
+        assert_eq!(status, 201, "{body}");
     }
 }
 
@@ -157,12 +162,7 @@ async fn detects_stores_and_serves_results(backend: Backend) {
     assert!(mean_iou >= 0.25, "mean IoU with the new objects {mean_iou:.3} (per frame {ious:?})");
 
     // A frame without change: a registered reference sent as live at its own pose gets little or no mask.
-    let registered: Vec<_> = runs(RunKind::Reference)
-        .into_iter()
-        .filter(|(_, f)| {
-            live.iter().any(|(_, l)| (l.slam_pose.x - f.slam_pose.x).hypot(l.slam_pose.y - f.slam_pose.y) < 2.0)
-        })
-        .collect();
+    let registered = references_near_live();
     for (_, unchanged) in registered.iter().step_by((registered.len() / 3).max(1)) {
         let (status, body) = detect(&server, unchanged, options.clone()).await;
         assert_eq!(status, 201, "{body}");

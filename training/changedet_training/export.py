@@ -79,6 +79,11 @@ def _export(
         shape = model(*inputs.values()).shape
     for dim, size in zip(proto.graph.output[0].type.tensor_type.shape.dim[1:], shape[1:]):
         dim.dim_value = size
+    save_with_metadata(proto, metadata, path)
+
+
+def save_with_metadata(proto: onnx.ModelProto, metadata: dict[str, str], path: Path) -> None:
+    """Replaces the model's ``metadata_props`` with ``metadata``, checks the model and writes it to ``path``."""
     del proto.metadata_props[:]
     for key, value in metadata.items():
         proto.metadata_props.add(key=key, value=value)
@@ -124,17 +129,25 @@ def _load_weights(model: torch.nn.Module, checkpoint: Path) -> dict:
     return state.get("extra", {})
 
 
-def detector_scoring(args: argparse.Namespace, val: dict) -> dict[str, str]:
-    """The detector's default scoring metadata: the command line's values, else the validation's
+def detector_scoring(
+    val: dict,
+    threshold: float | None = None,
+    threshold_without_uncertainty: float | None = None,
+    uncertainty_product: str | None = None,
+) -> dict[str, str]:
+    """The detector's default scoring metadata: the given values, else the validation's
     (``train_detector.pixel_metrics``: ``with_uncertainty`` / ``without_uncertainty`` when it measured both,
     else one ``threshold``). Keys left out fall back to the service's defaults (product on, 0.5)."""
     measured_both = "with_uncertainty" in val
-    product_threshold = val["with_uncertainty"]["threshold"] if measured_both else val.get("threshold")
+    if threshold is None:
+        threshold = val["with_uncertainty"]["threshold"] if measured_both else val.get("threshold")
+    if threshold_without_uncertainty is None and measured_both:
+        threshold_without_uncertainty = val["without_uncertainty"]["threshold"]
+    if uncertainty_product is None and measured_both:
+        uncertainty_product = str(val["uncertainty_product"]).lower()
     values = {
-        "changedet.threshold": args.threshold if args.threshold is not None else product_threshold,
-        "changedet.threshold_without_uncertainty": args.threshold_without_uncertainty
-        if args.threshold_without_uncertainty is not None
-        else (val["without_uncertainty"]["threshold"] if measured_both else None),
+        "changedet.threshold": threshold,
+        "changedet.threshold_without_uncertainty": threshold_without_uncertainty,
     }
     out = {}
     for key, value in values.items():
@@ -143,9 +156,8 @@ def detector_scoring(args: argparse.Namespace, val: dict) -> dict[str, str]:
         if not 0 < value < 1:
             raise SystemExit(f"{key} must be in (0, 1), got {value}")
         out[key] = str(value)
-    product = args.uncertainty_product or (str(val["uncertainty_product"]).lower() if measured_both else None)
-    if product is not None:
-        out["changedet.uncertainty_product"] = product
+    if uncertainty_product is not None:
+        out["changedet.uncertainty_product"] = uncertainty_product
     return out
 
 
@@ -180,7 +192,10 @@ def main(argv: list[str] | None = None) -> None:
         metrics = json.loads(args.metrics.read_text())
         extra["changedet.metrics"] = json.dumps(metrics, sort_keys=True)
     if args.kind == "detector":
-        extra.update(detector_scoring(args, metrics.get("val", {}) if args.metrics else {}))
+        val = metrics.get("val", {}) if args.metrics else {}
+        extra.update(
+            detector_scoring(val, args.threshold, args.threshold_without_uncertainty, args.uncertainty_product)
+        )
     if args.kind == "descriptor":
         inputs = export_descriptor(model, args.out, extra)
     else:

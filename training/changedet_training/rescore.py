@@ -21,7 +21,7 @@ import onnxruntime as ort
 import torch
 
 from .data import preprocessed
-from .export import detector_scoring
+from .export import detector_scoring, save_with_metadata
 from .train_detector import pixel_metrics
 
 
@@ -64,14 +64,9 @@ def rescore(model: Path, val_preprocessed: Path, domains: list[str], out: Path, 
         "val": measured,
         "rescored": {"val_data": manifest["dataset"], "val_data_seed": manifest["dataset_seed"]},
     }
-    no_overrides = argparse.Namespace(threshold=None, threshold_without_uncertainty=None, uncertainty_product=None)
-    meta.update(detector_scoring(no_overrides, measured))
+    meta.update(detector_scoring(measured))
     meta["changedet.metrics"] = json.dumps(metrics, sort_keys=True)
-    del proto.metadata_props[:]
-    for key, value in meta.items():
-        proto.metadata_props.add(key=key, value=value)
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(out))
+    save_with_metadata(proto, meta, out)
     return metrics
 
 

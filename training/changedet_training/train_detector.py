@@ -102,14 +102,14 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, ce
     probability alone (``without_uncertainty``), each at its own best threshold. The one with the higher F1
     there becomes the model's default (``uncertainty_product``), and the top-level ``threshold`` /
     ``at_threshold`` are its figures: validation chooses the scoring as it chooses the threshold."""
-    scorings = ["with_uncertainty", "without_uncertainty"] if certainty is not None else ["probability"]
+    scorings = ["without_uncertainty"] + (["with_uncertainty"] if certainty is not None else [])
     counts = {name: {t: [0, 0, 0] for t in THRESHOLDS} for name in scorings}
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
             live, ref, att, mask = collate(samples[i : i + batch])
             prob = model(live, ref, att)[:, 0]
-            scores = {"probability": prob, "without_uncertainty": prob}
+            scores = {"without_uncertainty": prob}
             if certainty is not None:
                 scores["with_uncertainty"] = prob * certainty(samples[i : i + batch])
             truth = mask.bool()
@@ -126,7 +126,7 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, ce
         best = max(THRESHOLDS, key=lambda t: prf[t]["f1"])
         measured[name] = {**prf[0.5], "threshold": best, "at_threshold": prf[best]}
     if certainty is None:
-        return {**measured["probability"], "frames": len(samples)}
+        return {**measured["without_uncertainty"], "frames": len(samples)}
     product = measured["with_uncertainty"]["at_threshold"]["f1"] >= measured["without_uncertainty"]["at_threshold"]["f1"]
     chosen = measured["with_uncertainty" if product else "without_uncertainty"]
     return {**chosen, **measured, "uncertainty_product": product, "frames": len(samples)}

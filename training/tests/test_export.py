@@ -5,8 +5,6 @@ import pytest
 import torch
 from torch import nn
 
-import argparse
-
 from changedet_training.export import detector_scoring, export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import CONFIG as LITE
@@ -86,24 +84,21 @@ def test_faithful_detector_export_contract_and_parity(tmp_path):
 
 
 def test_detector_scoring_comes_from_validation_unless_the_command_line_says_otherwise():
-    cli = lambda **kw: argparse.Namespace(
-        **{"threshold": None, "threshold_without_uncertainty": None, "uncertainty_product": None, **kw}
-    )
     val = {
         "threshold": 0.9,
         "uncertainty_product": False,
         "with_uncertainty": {"threshold": 0.02},
         "without_uncertainty": {"threshold": 0.9},
     }
-    assert detector_scoring(cli(), val) == {
+    assert detector_scoring(val) == {
         "changedet.threshold": "0.02",
         "changedet.threshold_without_uncertainty": "0.9",
         "changedet.uncertainty_product": "false",
     }
-    assert detector_scoring(cli(threshold=0.3, uncertainty_product="true"), val)["changedet.threshold"] == "0.3"
-    assert detector_scoring(cli(threshold=0.3, uncertainty_product="true"), val)["changedet.uncertainty_product"] == "true"
+    assert detector_scoring(val, threshold=0.3, uncertainty_product="true")["changedet.threshold"] == "0.3"
+    assert detector_scoring(val, threshold=0.3, uncertainty_product="true")["changedet.uncertainty_product"] == "true"
     # One scoring measured (GT-flow source), or no metrics: only what is known is written.
-    assert detector_scoring(cli(), {"threshold": 0.4}) == {"changedet.threshold": "0.4"}
-    assert detector_scoring(cli(), {}) == {}
+    assert detector_scoring({"threshold": 0.4}) == {"changedet.threshold": "0.4"}
+    assert detector_scoring({}) == {}
     with pytest.raises(SystemExit, match="threshold_without_uncertainty must be in"):
-        detector_scoring(cli(threshold_without_uncertainty=1.5), val)
+        detector_scoring(val, threshold_without_uncertainty=1.5)

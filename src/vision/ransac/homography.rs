@@ -65,33 +65,39 @@ impl Homography {
         let (tt, pt) = hartley(matches.iter().map(|c| c.to));
         let mut ata = Normal9::zeros();
         for (a, b) in pf.iter().zip(&pt) {
-            let (x, y, u, v) = (a[0], a[1], b[0], b[1]);
-            accumulate(&mut ata, &[-x, -y, -1.0, 0.0, 0.0, 0.0, u * x, u * y, u]);
-            accumulate(&mut ata, &[0.0, 0.0, 0.0, -x, -y, -1.0, v * x, v * y, v]);
+            for row in &dlt_rows(*a, *b) {
+                accumulate(&mut ata, row);
+            }
         }
         let hn = mat3(&null_vector(ata)?);
         let h = tt.try_inverse()? * hn * tf;
         Some(Self(h).normalized())
     }
-}
 
-impl Homography {
     /// The exact homography through four correspondences (normalised, then the 8×8 system with `h₃₃ = 1`
     /// solved by Gaussian elimination with partial pivoting); `None` when the system is singular (three
     /// collinear points, or the points' centroid mapped to infinity, which no camera pair does).
     pub fn fit_four(sample: &[Correspondence; 4]) -> Option<Self> {
         let (tf, pf) = hartley(sample.iter().map(|c| c.from));
         let (tt, pt) = hartley(sample.iter().map(|c| c.to));
+        // With h₃₃ = 1 each DLT row `r · h = 0` becomes `r[..8] · h[..8] = −r[8]`.
         let mut a = [[0.0f64; 9]; 8];
         for (i, (p, q)) in pf.iter().zip(&pt).enumerate() {
-            let (x, y, u, v) = (p[0], p[1], q[0], q[1]);
-            a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
-            a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+            for (k, mut row) in dlt_rows(*p, *q).into_iter().enumerate() {
+                row[8] = -row[8];
+                a[2 * i + k] = row;
+            }
         }
         let h = solve8(a)?;
         let hn = mat3(&[h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0]);
         Some(Self(tt.try_inverse()? * hn * tf).normalized())
     }
+}
+
+/// The two rows of the DLT system `A h = 0` that the match `from → to` contributes (row-major `h`).
+fn dlt_rows(from: [f64; 2], to: [f64; 2]) -> [[f64; 9]; 2] {
+    let ([x, y], [u, v]) = (from, to);
+    [[-x, -y, -1.0, 0.0, 0.0, 0.0, u * x, u * y, u], [0.0, 0.0, 0.0, -x, -y, -1.0, v * x, v * y, v]]
 }
 
 /// Solves the 8×8 system whose augmented rows are `a` (last column = right-hand side).
@@ -122,8 +128,14 @@ fn solve8(mut a: [[f64; 9]; 8]) -> Option<[f64; 8]> {
 
 /// Forward transfer error `|H · from − to|` in pixels (infinite when `from` maps to infinity).
 pub fn transfer_error(h: &Homography, c: &Correspondence) -> f64 {
+    squared_transfer_error(h, c).sqrt()
+}
+
+/// Its square, without the root: what RANSAC's scoring loop compares with the squared threshold.
+#[inline]
+fn squared_transfer_error(h: &Homography, c: &Correspondence) -> f64 {
     match h.apply(c.from) {
-        Some(p) => ((p[0] - c.to[0]).powi(2) + (p[1] - c.to[1]).powi(2)).sqrt(),
+        Some(p) => (p[0] - c.to[0]).powi(2) + (p[1] - c.to[1]).powi(2),
         None => f64::INFINITY,
     }
 }
@@ -175,15 +187,7 @@ impl Model for Homography {
 
     #[inline]
     fn squared_error(&self, c: &Correspondence) -> f64 {
-        let (m, p) = (&self.0, c.from);
-        let w = m[(2, 0)] * p[0] + m[(2, 1)] * p[1] + m[(2, 2)];
-        if w.abs() < 1e-12 {
-            return f64::INFINITY;
-        }
-        let inv = 1.0 / w;
-        let dx = (m[(0, 0)] * p[0] + m[(0, 1)] * p[1] + m[(0, 2)]) * inv - c.to[0];
-        let dy = (m[(1, 0)] * p[0] + m[(1, 1)] * p[1] + m[(1, 2)]) * inv - c.to[1];
-        dx * dx + dy * dy
+        squared_transfer_error(self, c)
     }
 }
 
