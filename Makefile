@@ -80,7 +80,8 @@ MODEL_DATA  ?= $(CURDIR)/data/training
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
-	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector
+	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector \
+	fixtures
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -92,6 +93,9 @@ models-env: $(VPY) ## Python virtual environment for training/ (PyTorch, ~7 GB w
 
 training-test: $(VPY) ## Fast tests of training/ (pytest; 16 s idle, ~3 min under load)
 	cd training && $(VPY) -m pytest -q
+
+fixtures: $(VPY) ## Rewrite the contract fixture models that the Rust tests load (tests/fixtures/)
+	cd training && $(VPY) -m changedet_training.fixtures aligner --out $(CURDIR)/tests/fixtures/aligner_constant_shift.onnx
 
 training-test-all: $(VPY) ## All tests of training/, including the faithful 95M-parameter CSCDNet export
 	cd training && $(VPY) -m pytest -q -m ''

@@ -59,7 +59,8 @@ fn bench(c: &mut Criterion) {
     let (live_gray, ref_gray) = (live.to_gray(), references[10].to_gray());
     let alignment =
         align(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default(), &UncertaintyParams::default()).unwrap();
-    let prepared = prepare(descriptor, &live, &references[10], &grids, &settings, &mut Timings::default()).unwrap();
+    let prepared =
+        prepare(descriptor, None, &live, &references[10], &grids, &settings, &mut Timings::default()).unwrap();
 
     let mut group = c.benchmark_group("pipeline_640x480");
     group.sample_size(10);
@@ -89,7 +90,7 @@ fn bench(c: &mut Criterion) {
     group.bench_function("stages_1_to_4", |b| {
         b.iter(|| {
             let mut t = Timings::default();
-            let p = prepare(descriptor, &live, &references[10], &grids, &settings, &mut t).unwrap();
+            let p = prepare(descriptor, None, &live, &references[10], &grids, &settings, &mut t).unwrap();
             detect(detector, &p, (640, 480), &settings, &mut t).unwrap()
         })
     });

@@ -9,7 +9,7 @@
 //!
 //! ```text
 //! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4]
-//! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit] [--variational 5] [--max 3]
+//! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors] [--variational 5] [--max 3]
 //! ```
 //!
 //! Other knobs: `--stride`, `--iterations`, `--blur`, `--finest`, `--min-gradient`, `--propagation`,
@@ -17,7 +17,9 @@
 //!
 //! Priors come from SLAM poses and the camera mounting only (the service has no live depth): `plane` is
 //! the homography of a fronto-parallel plane 3 m ahead, `floor` that of the floor, `refit` a RANSAC
-//! homography on the confident correspondences of a first prior-less pass.
+//! homography on the confident correspondences of a first prior-less pass; `descriptors` is what the service
+//! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
+//! `match_reference`).
 
 use changedet::sim::{self, Camera, Dataset, Domain, FrameEntry, Pose2, Preset, RunKind};
 use changedet::vision::flow::DisParams;
@@ -41,6 +43,9 @@ enum Prior {
     Floor,
     /// Two passes: RANSAC homography on the confident correspondences of a first prior-less pass.
     Refit,
+    /// The service's own prior: the RANSAC homography of the patch-descriptor matches (shipped descriptor
+    /// model, `inference.descriptor_model`; needs `ORT_DYLIB_PATH`, as `make` sets it).
+    Descriptors,
 }
 
 struct Args {
@@ -79,7 +84,8 @@ fn parse() -> Res<Args> {
                     "plane" => Prior::Plane,
                     "floor" => Prior::Floor,
                     "refit" => Prior::Refit,
-                    other => return Err(format!("--prior none|plane|floor, not {other}").into()),
+                    "descriptors" => Prior::Descriptors,
+                    other => return Err(format!("--prior none|plane|floor|refit|descriptors, not {other}").into()),
                 }
             }
             "--png" => a.png = Some(v()?.into()),
@@ -118,7 +124,7 @@ fn pose_prior(camera: &Camera, kind: Prior, live: Pose2, reference: Pose2) -> Op
         for i in 0..5 {
             let u = w * (0.1 + 0.2 * i as f32);
             let (v, depth) = match kind {
-                Prior::None | Prior::Refit => return None,
+                Prior::None | Prior::Refit | Prior::Descriptors => return None,
                 Prior::Plane => (h * (0.1 + 0.2 * j as f32), 3.0),
                 Prior::Floor => {
                     // Rows below the horizon; the ray parameter of `ray_dir` is camera depth.
@@ -135,6 +141,21 @@ fn pose_prior(camera: &Camera, kind: Prior, live: Pose2, reference: Pose2) -> Op
         }
     }
     Homography::fit_dlt(&m)
+}
+
+/// The service's prior: the homography RANSAC verifies on the descriptor matches of live and reference.
+fn descriptor_prior(
+    model: &changedet::inference::PatchDescriptor,
+    ds: &Dataset,
+    live: &FrameEntry,
+    reference: &FrameEntry,
+) -> Res<Option<Homography>> {
+    let describe = |f: &FrameEntry| -> Res<changedet::vision::DescriptorGrid> {
+        let img = ds.rgb(f)?;
+        Ok(model.describe(&RgbImage::from_rgb8(img.width() as usize, img.height() as usize, img.as_raw())?)?)
+    };
+    let params = changedet::vision::attention::AttentionParams::default();
+    Ok(changedet::vision::attention::match_reference(&describe(live)?, &describe(reference)?, &params).homography)
 }
 
 /// Homography from the confident correspondences (uncertainty < 0.3, every 8th pixel) of a first pass.
@@ -227,6 +248,14 @@ fn main() -> Res<()> {
         return generate(&a);
     }
     let ds = Dataset::load(&a.data)?;
+    let descriptor = match a.prior {
+        Prior::Descriptors => {
+            let config = changedet::config::Config::defaults().inference;
+            changedet::inference::init_runtime(&config)?;
+            changedet::inference::Models::load(&config)?.descriptor
+        }
+        _ => None,
+    };
     let camera = ds.manifest.camera;
     let (w, h) = (camera.intrinsics.width as usize, camera.intrinsics.height as usize);
     let (mut all_epe, mut all_unc, mut all_textured) = (Vec::new(), Vec::new(), Vec::new());
@@ -250,7 +279,10 @@ fn main() -> Res<()> {
             let gt =
                 sim::ground_truth_flow(&camera, &ds.depth_m(live)?, live.pose, &ds.depth_m(reference)?, reference.pose);
             let mask = ds.mask(live)?;
-            let prior = pose_prior(&camera, a.prior, live.slam_pose, reference.slam_pose);
+            let prior = match &descriptor {
+                Some(model) => descriptor_prior(model, &ds, live, reference)?,
+                None => pose_prior(&camera, a.prior, live.slam_pose, reference.slam_pose),
+            };
             let t = Instant::now();
             let mut al = align(&lg, &rg, prior.as_ref(), &a.dis, &a.unc)?;
             let prior = if a.prior == Prior::Refit {

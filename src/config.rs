@@ -119,6 +119,8 @@ pub struct InferenceConfig {
     pub descriptor_model: String,
     /// The change-detector model; empty: none (detection unavailable).
     pub detector_model: String,
+    /// A learned aligner that replaces stage 1's DIS flow and uncertainty; empty: none (DIS).
+    pub aligner_model: String,
     /// ORT sessions per model, created at start: how many requests run a model at once.
     pub sessions_per_model: usize,
     /// Threads each session uses for one run; 0: ONNX Runtime's default (one per core).

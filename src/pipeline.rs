@@ -16,7 +16,7 @@
 use std::time::Instant;
 
 use crate::domain::{StageSwitches, StageTiming};
-use crate::inference::{ChangeDetector, PatchDescriptor};
+use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
 use crate::vision::flow::DisParams;
 use crate::vision::regions::{Region, regions};
@@ -95,8 +95,10 @@ impl Timings {
 }
 
 /// Stages 1 and 2: live descriptors, matching against the sequence, the attention mask, alignment and warp.
+/// Alignment is DIS seeded with the matched reference's homography, or the learned `aligner` when given.
 pub fn prepare(
     descriptor: &PatchDescriptor,
+    aligner: Option<&Aligner>,
     live: &RgbImage,
     reference: &RgbImage,
     sequence: &[DescriptorGrid],
@@ -124,20 +126,18 @@ pub fn prepare(
     let polarity = if attending { settings.polarity } else { Polarity::None };
     let attention = combine(&live_grid, &matches, polarity);
     let (warped, uncertainty) = if settings.stages.warp {
-        let alignment = timings.time("alignment", || {
-            align(
-                &live.to_gray(),
-                &reference.to_gray(),
-                prior.as_ref(),
-                &DisParams::default(),
-                &UncertaintyParams::default(),
-            )
-        });
-        let alignment = alignment.map_err(|e| e.to_string())?;
-        let warped = timings.time("warp", || warp(&reference, &alignment.flow)).map_err(|e| e.to_string())?;
+        let (flow, uncertainty) = timings.time("alignment", || match aligner {
+            Some(model) => model.align(&live, &reference),
+            None => {
+                let (dis, params) = (DisParams::default(), UncertaintyParams::default());
+                let alignment = align(&live.to_gray(), &reference.to_gray(), prior.as_ref(), &dis, &params);
+                alignment.map(|a| (a.flow, a.uncertainty)).map_err(|e| e.to_string())
+            }
+        })?;
+        let warped = timings.time("warp", || warp(&reference, &flow)).map_err(|e| e.to_string())?;
         let image =
             RgbImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { warped.image.get(x, y) } else { [0.0; 3] });
-        (image, alignment.uncertainty)
+        (image, uncertainty)
     } else {
         (reference, GrayImage::new(w, h, 0.0))
     };
@@ -167,4 +167,44 @@ pub fn detect(
         let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
         Ok(Detected { confidence, mask, regions, attention: prepared.attention.clone() })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Config, InferenceConfig};
+    use crate::inference::{Models, init_runtime};
+
+    /// With a learned aligner configured, stage 1 is its flow and its uncertainty: the warp follows the
+    /// fixture's constant (8, −4) px at the working size, and identical frames are certain everywhere.
+    #[test]
+    fn a_configured_aligner_replaces_dis() {
+        let config = Config::defaults().inference;
+        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
+        let aligner_model = "tests/fixtures/aligner_constant_shift.onnx".into();
+        let models = Models::load(&InferenceConfig { detector_model: String::new(), aligner_model, ..config }).unwrap();
+        let descriptor = models.descriptor.as_ref().unwrap();
+        let pattern = |x: usize, y: usize| ((x * 7 + y * 3) % 11) as f32 / 11.0;
+        let frame = RgbImage::from_fn(640, 480, |x, y| [x as f32 / 640.0, y as f32 / 480.0, pattern(x, y)]);
+        let settings = Settings {
+            stages: StageSwitches { warp: true, attention: false, uncertainty: true },
+            polarity: Polarity::None,
+            threshold: 0.5,
+            min_region_area: 1,
+            matched: 0,
+        };
+        let mut timings = Timings::default();
+        let prepared =
+            prepare(descriptor, models.aligner.as_ref(), &frame, &frame, &[], &settings, &mut timings).unwrap();
+        assert!(timings.0.iter().any(|t| t.stage == "alignment"));
+        assert!(prepared.uncertainty.data().iter().all(|&u| u == 0.0));
+        for (x, y) in [(100, 100), (300, 200), (631, 479)] {
+            let (got, want) = (prepared.warped.get(x, y), frame.get(x + 8, y - 4));
+            assert!(got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-4), "{got:?} vs {want:?} at {x},{y}");
+        }
+        // The correspondence leaves the reference: no reference content there.
+        for (x, y) in [(632, 100), (100, 3)] {
+            assert_eq!(prepared.warped.get(x, y), [0.0; 3], "at {x},{y}");
+        }
+    }
 }

@@ -208,8 +208,16 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
             let live = vision_rgb(&dataset.rgb(frame)?)?;
             let reference = vision_rgb(&dataset.rgb(ref_frame)?)?;
             let settings = Settings { matched, ..settings };
-            let prepared = prepare(descriptor, &live, &reference, &sequence, &settings, &mut Timings::default())
-                .map_err(anyhow::Error::msg)?;
+            let prepared = prepare(
+                descriptor,
+                models.aligner.as_ref(),
+                &live,
+                &reference,
+                &sequence,
+                &settings,
+                &mut Timings::default(),
+            )
+            .map_err(anyhow::Error::msg)?;
             let rel = format!("{}/{run}/{:06}", domain.name(), frame.index);
             write_outputs(&args.out.join(&rel), &prepared)?;
             frames.push(FrameRecord {

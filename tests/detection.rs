@@ -443,6 +443,48 @@ async fn without_models_detection_is_unavailable_and_health_says_so() {
     server.stop().await;
 }
 
+/// The contract fixture of `training/changedet_training/fixtures.py`: flow (4, −2) px at 320×240
+/// everywhere, uncertainty 4 · |live − reference|.
+const ALIGNER_FIXTURE: &str = "tests/fixtures/aligner_constant_shift.onnx";
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_configured_aligner_takes_over_stage_one() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.inference.aligner_model = ALIGNER_FIXTURE.into();
+    let server = TestServer::start(config).await;
+    let (status, ready) = server.get_json("/readyz").await;
+    assert_eq!(status, 200, "{ready}");
+    let kinds: Vec<&str> = ready["models"].as_array().unwrap().iter().map(|m| m["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["patch_descriptor", "change_detector", "aligner"]);
+    register_references(&server).await;
+
+    // Its uncertainty is what the product uses: zero for a reference sent as live at its own pose (so the
+    // product changes nothing), positive where a live frame with new objects differs from its reference.
+    let (_, unchanged) = &references_near_live()[0];
+    let options = |product: bool| json!({"return_probability": true, "uncertainty": product});
+    let (status, same_with) = detect(&server, unchanged, options(true)).await;
+    assert_eq!(status, 201, "{same_with}");
+    let (_, same_without) = detect(&server, unchanged, options(false)).await;
+    assert_eq!(same_with["probability_png"], same_without["probability_png"]);
+
+    let live = &runs(RunKind::Live)[0].1;
+    let (status, with) = detect(&server, live, options(true)).await;
+    assert_eq!(status, 201, "{with}");
+    let (_, without) = detect(&server, live, options(false)).await;
+    let (p, q) = (png_field(&with, "probability_png"), png_field(&without, "probability_png"));
+    assert!(p.pixels().zip(q.pixels()).all(|(a, b)| a[0] <= b[0].saturating_add(1)));
+    assert!(p.pixels().zip(q.pixels()).any(|(a, b)| a[0] + 1 < b[0]), "the aligner's uncertainty lowered nothing");
+    assert!(stage_names(&with).iter().any(|s| s == "alignment"));
+    let sha = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(std::fs::read(ALIGNER_FIXTURE).unwrap()));
+    assert!(
+        with["models"].as_array().unwrap().contains(&json!({"kind": "aligner", "sha256": sha})),
+        "{}",
+        with["models"]
+    );
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_wrong_model_is_refused_at_start_with_the_mismatch_named() {
     let data = TestData::new(Backend::Sqlite).await;
@@ -457,6 +499,10 @@ async fn a_wrong_model_is_refused_at_start_with_the_mismatch_named() {
     ] {
         assert!(err.contains(needle), "{err:?} does not mention {needle:?}");
     }
+    let mut config = data.config();
+    config.inference.aligner_model = "models/change_detector.onnx".into();
+    let err = changedet::startup::Application::build(config).await.err().expect("the start is refused").to_string();
+    assert!(err.contains("inference.aligner_model") && err.contains("input \"source\" is missing"), "{err}");
     let mut config = data.config();
     config.inference.descriptor_model = "models/missing.onnx".into();
     let err = changedet::startup::Application::build(config).await.err().expect("the start is refused").to_string();

@@ -19,6 +19,8 @@ pub enum ModelKind {
     PatchDescriptor,
     /// The masked CSCDNet of stage 3.
     ChangeDetector,
+    /// An optional learned replacement of stage 1's DIS alignment (flow and uncertainty).
+    Aligner,
 }
 
 impl ModelKind {
@@ -27,6 +29,7 @@ impl ModelKind {
         match self {
             Self::PatchDescriptor => "patch_descriptor",
             Self::ChangeDetector => "change_detector",
+            Self::Aligner => "aligner",
         }
     }
 
@@ -34,6 +37,7 @@ impl ModelKind {
         match self {
             Self::PatchDescriptor => &["image"],
             Self::ChangeDetector => &["live", "reference", "attention"],
+            Self::Aligner => &["source", "target"],
         }
     }
 
@@ -41,6 +45,7 @@ impl ModelKind {
         match self {
             Self::PatchDescriptor => "descriptors",
             Self::ChangeDetector => "change_prob",
+            Self::Aligner => "flow",
         }
     }
 }
@@ -95,6 +100,13 @@ pub struct DetectorContract {
     pub polarity: Polarity,
     /// Default scoring, chosen on validation data.
     pub scoring: Scoring,
+}
+
+/// What the service needs to know to feed a checked aligner.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlignerContract {
+    /// Input (width, height); the flow is in pixels of this size.
+    pub input: (usize, usize),
 }
 
 /// Reads every `changedet.*` key of a session's metadata.
@@ -296,6 +308,20 @@ pub fn check_detector(session: &Session) -> Result<DetectorContract, Vec<String>
         }
         _ => None,
     };
+    finish(c, contract)
+}
+
+/// Checks a loaded model against the aligner contract; the error lists every mismatch.
+pub fn check_aligner(session: &Session) -> Result<AlignerContract, Vec<String>> {
+    let kind = ModelKind::Aligner;
+    let (mut c, width, height) = begin(session, kind)?;
+    let (h, w) = (height.map(|v| v as i64), width.map(|v| v as i64));
+    for name in kind.inputs() {
+        c.tensor("input", name, outlet(session.inputs(), name), [None, Some(3), h, w]);
+    }
+    c.tensor("output", kind.output(), outlet(session.outputs(), kind.output()), [None, Some(2), h, w]);
+    c.tensor("output", "uncertainty", outlet(session.outputs(), "uncertainty"), [None, Some(1), h, w]);
+    let contract = width.zip(height).map(|input| AlignerContract { input });
     finish(c, contract)
 }
 

@@ -14,5 +14,5 @@ mod pool;
 mod runtime;
 
 pub use contract::{CONTRACT_VERSION, DEFAULT_THRESHOLD, ModelKind, Scoring};
-pub use models::{ChangeDetector, ModelInfo, Models, PatchDescriptor};
+pub use models::{Aligner, ChangeDetector, ModelInfo, Models, PatchDescriptor};
 pub use runtime::{RuntimeInfo, init_runtime};

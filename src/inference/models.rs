@@ -13,12 +13,14 @@ use ort::value::Tensor;
 use sha2::{Digest, Sha256};
 
 use super::contract::{
-    DescriptorContract, DetectorContract, ModelKind, Scoring, check_descriptor, check_detector, metadata,
+    AlignerContract, DescriptorContract, DetectorContract, ModelKind, Scoring, check_aligner, check_descriptor,
+    check_detector, metadata,
 };
 use super::pool::SessionPool;
 use super::runtime::environment;
 use crate::config::InferenceConfig;
 use crate::vision::attention::Polarity;
+use crate::vision::flow::{FlowField, rescale};
 use crate::vision::resize::resize_bilinear;
 use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
 
@@ -197,13 +199,62 @@ impl ChangeDetector {
     }
 }
 
-/// The models the service runs; either may be absent (not configured).
+/// A learned stage-1 aligner, used instead of DIS when configured (DESIGN §3 `aligner`).
+pub struct Aligner {
+    loaded: Loaded,
+    input: (usize, usize),
+}
+
+impl Aligner {
+    /// What was loaded.
+    pub fn info(&self) -> &ModelInfo {
+        &self.loaded.info
+    }
+
+    /// Flow `live` → `reference` (`reference_xy = live_xy + flow`) and its uncertainty in `[0, 1]`, at the
+    /// size of `live`. Both frames are resized to the model's input; the flow is rescaled from its pixels
+    /// to `live`'s, and an uncertainty that is not a number counts as 1 (no reliable correspondence).
+    pub fn align(&self, live: &RgbImage, reference: &RgbImage) -> Result<(FlowField, GrayImage), String> {
+        let kind = ModelKind::Aligner;
+        let (w, h) = self.input;
+        let tensor = |image: &RgbImage| {
+            Tensor::from_array(([1usize, 3, h, w], planar(&resize_bilinear(image, w, h)))).map_err(run_error(kind))
+        };
+        let (source, target) = (tensor(reference)?, tensor(live)?);
+        let (flow, uncertainty) = self.loaded.pool.with_session(|session| {
+            let outputs = session.run(ort::inputs!["source" => source, "target" => target]).map_err(run_error(kind))?;
+            let (_, flow) = outputs["flow"].try_extract_tensor::<f32>().map_err(run_error(kind))?;
+            let (_, uncertainty) = outputs["uncertainty"].try_extract_tensor::<f32>().map_err(run_error(kind))?;
+            Ok::<_, String>((flow.to_vec(), uncertainty.to_vec()))
+        })?;
+        let n = w * h;
+        if (flow.len(), uncertainty.len()) != (2 * n, n) {
+            return Err(format!(
+                "the aligner returned {} flow and {} uncertainty values for a {w}x{h} input",
+                flow.len(),
+                uncertainty.len()
+            ));
+        }
+        let flow = FlowField::from_vec(w, h, (0..n).map(|i| [flow[i], flow[n + i]]).collect());
+        let uncertainty = GrayImage::from_vec(
+            w,
+            h,
+            uncertainty.iter().map(|&u| if u.is_nan() { 1.0 } else { u.clamp(0.0, 1.0) }).collect(),
+        );
+        let (flow, uncertainty) = (flow.map_err(|e| e.to_string())?, uncertainty.map_err(|e| e.to_string())?);
+        Ok((rescale(&flow, live.width(), live.height()), resize_bilinear(&uncertainty, live.width(), live.height())))
+    }
+}
+
+/// The models the service runs; each may be absent (not configured).
 #[derive(Default)]
 pub struct Models {
     /// Stage 2 (and the stage 1 prior).
     pub descriptor: Option<PatchDescriptor>,
     /// Stage 3.
     pub detector: Option<ChangeDetector>,
+    /// Stage 1 instead of DIS.
+    pub aligner: Option<Aligner>,
 }
 
 impl Models {
@@ -228,19 +279,30 @@ impl Models {
                 Ok::<_, String>(ChangeDetector { loaded, input, attention_grid, polarity, scoring })
             })
             .transpose()?;
-        Ok(Self { descriptor, detector })
+        let aligner = configured(&config.aligner_model)
+            .then(|| {
+                let key = "inference.aligner_model";
+                let (loaded, AlignerContract { input }) =
+                    load(key, &config.aligner_model, ModelKind::Aligner, check_aligner, config)?;
+                Ok::<_, String>(Aligner { loaded, input })
+            })
+            .transpose()?;
+        Ok(Self { descriptor, detector, aligner })
     }
 
-    /// What is loaded.
+    /// What is loaded: descriptor, detector, aligner, those present.
     pub fn infos(&self) -> Vec<ModelInfo> {
-        self.descriptor.iter().map(|d| d.info().clone()).chain(self.detector.iter().map(|d| d.info().clone())).collect()
+        let descriptor = self.descriptor.as_ref().map(PatchDescriptor::info);
+        let detector = self.detector.as_ref().map(ChangeDetector::info);
+        let aligner = self.aligner.as_ref().map(Aligner::info);
+        [descriptor, detector, aligner].into_iter().flatten().cloned().collect()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
+    use crate::config::{Config, InferenceConfig};
     use crate::inference::init_runtime;
 
     /// Every shipped model loads through ort, fits its contract and computes what the contract says.
@@ -266,5 +328,50 @@ mod tests {
         assert_eq!((prob.width(), prob.height()), (512, 384));
         assert!(prob.data().iter().all(|p| (0.0..=1.0).contains(p)));
         assert!(detector.predict(&image, &image, &Mask::new(40, 20, true)).is_err());
+    }
+
+    /// The contract fixture of `training/changedet_training/fixtures.py`: a 320×240 aligner whose flow is
+    /// (4, −2) px everywhere and whose uncertainty is 4 · |live − reference|.
+    const ALIGNER_FIXTURE: &str = "tests/fixtures/aligner_constant_shift.onnx";
+
+    fn aligner_only(path: &str) -> InferenceConfig {
+        let config = Config::defaults().inference;
+        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
+        InferenceConfig {
+            descriptor_model: String::new(),
+            detector_model: String::new(),
+            aligner_model: path.into(),
+            ..config
+        }
+    }
+
+    /// A configured aligner is checked like the other models, and what it returns comes back at the frame's
+    /// size: the flow in the frame's pixels, the uncertainty resized.
+    #[test]
+    fn a_configured_aligner_is_checked_and_its_flow_rescaled_to_the_frame() {
+        let models = Models::load(&aligner_only(ALIGNER_FIXTURE)).unwrap();
+        let aligner = models.aligner.as_ref().unwrap();
+        assert_eq!(aligner.input, (320, 240));
+        assert_eq!(models.infos().iter().map(|m| m.kind.as_str()).collect::<Vec<_>>(), ["aligner"]);
+
+        let reference = RgbImage::from_fn(640, 480, |x, y| [x as f32 / 640.0, y as f32 / 480.0, 0.5]);
+        let live = RgbImage::from_fn(640, 480, |x, y| {
+            let p = reference.get(x, y);
+            if (100..200).contains(&x) && (100..200).contains(&y) { [p[0] + 0.1, p[1] + 0.1, 0.6] } else { p }
+        });
+        let (flow, uncertainty) = aligner.align(&live, &reference).unwrap();
+        assert_eq!((flow.width(), flow.height(), uncertainty.width(), uncertainty.height()), (640, 480, 640, 480));
+        // (4, −2) px of the 320×240 input are (8, −4) px of the 640×480 frame.
+        assert!(flow.data().iter().all(|f| (f[0] - 8.0).abs() < 1e-4 && (f[1] + 4.0).abs() < 1e-4));
+        assert!((uncertainty.get(150, 150) - 0.4).abs() < 1e-3, "{}", uncertainty.get(150, 150));
+        assert!(uncertainty.get(400, 300) < 1e-4, "{}", uncertainty.get(400, 300));
+
+        // Another kind of model given as the aligner is refused, naming the key and each mismatch.
+        let err = Models::load(&aligner_only("models/change_detector.onnx")).err().unwrap();
+        for needle in
+            ["inference.aligner_model", "changedet.kind is \"change_detector\"", "input \"source\" is missing"]
+        {
+            assert!(err.contains(needle), "{err:?} does not mention {needle:?}");
+        }
     }
 }

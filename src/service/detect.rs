@@ -117,7 +117,7 @@ impl Service {
     pub async fn detect(&self, caller: &Caller, site: &str, input: DetectInput) -> Result<DetectionOutcome> {
         let started = Instant::now();
         let models = self.inner.models.clone();
-        let (Some(descriptor), Some(detector)) = (&models.descriptor, &models.detector) else {
+        let (Some(_), Some(detector)) = (&models.descriptor, &models.detector) else {
             return Err(Error::Unavailable(
                 "models not loaded: detection needs inference.descriptor_model and inference.detector_model".into(),
             ));
@@ -185,8 +185,9 @@ impl Service {
                         })
                         .collect::<Result<Vec<_>>>()
                 })?;
-                let prepared =
-                    prepare(descriptor, &live, &reference, &sequence, &settings, &mut timings).map_err(internal)?;
+                let aligner = cpu_models.aligner.as_ref();
+                let prepared = prepare(descriptor, aligner, &live, &reference, &sequence, &settings, &mut timings)
+                    .map_err(internal)?;
                 let size = (checked.width as usize, checked.height as usize);
                 let detected = detect(detector, &prepared, size, &settings, &mut timings).map_err(internal)?;
                 let mask_bytes = mask_png(&detected.mask)?;
@@ -224,10 +225,7 @@ impl Service {
             frame_confidence,
             regions: detected.regions,
             timings: Vec::new(),
-            models: [descriptor.info(), detector.info()]
-                .into_iter()
-                .map(|m| ModelVersion { kind: m.kind.clone(), sha256: m.sha256.clone() })
-                .collect(),
+            models: models.infos().into_iter().map(|m| ModelVersion { kind: m.kind, sha256: m.sha256 }).collect(),
             live_key,
             mask_key,
             probability_key,

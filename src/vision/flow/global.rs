@@ -1,13 +1,20 @@
-//! Global translation search: a cheap stand-in prior when the caller has no homography.
+//! Global seeds of the pyramid: a translation search, and the check that picks between it and the caller's
+//! homography.
 //!
 //! Coarse-to-fine Lucas–Kanade only captures displacements of a few pixels at the coarsest level, and the
 //! fine textures of indoor scenes (carpet, wood grain) vanish there, so a robot's yaw offset of a few
 //! degrees (tens of pixels) is often missed. Edges (wall corners, furniture outlines) do survive
 //! downsampling, so an exhaustive search of the translation that best correlates the gradient-magnitude
-//! images of a coarse level recovers the dominant shift robustly; it then seeds the pyramid like a prior.
+//! images of a coarse level recovers the dominant shift robustly.
+//!
+//! The caller's homography (the pipeline's comes from RANSAC on patch-descriptor matches) is usually the
+//! better seed, but on repetitive floors and shelves it can lock onto the wrong repetition and send the
+//! whole pyramid hundreds of pixels astray. The same edge correlation, evaluated under each candidate,
+//! decides which seed the pyramid starts from.
 
 use crate::vision::filter::sobel;
 use crate::vision::image::GrayImage;
+use crate::vision::ransac::Homography;
 use rayon::prelude::*;
 
 /// Zero-mean gradient magnitude of `img`.
@@ -18,38 +25,84 @@ fn edges(img: &GrayImage) -> GrayImage {
     mag.map(|v| v - mean)
 }
 
-/// Integer translation `d` (within `±radius` pixels) maximising the normalised correlation of the
-/// gradient magnitudes of `target(x)` and `source(x + d)` over their overlap, which must cover at least half
-/// of the image; `None` when no shift qualifies or the images carry no edges.
-pub(super) fn best_translation(target: &GrayImage, source: &GrayImage, radius: usize) -> Option<[f32; 2]> {
-    let (t, s) = (edges(target), edges(source));
-    let (w, h) = (t.width() as isize, t.height() as isize);
-    let r = radius as isize;
-    let shifts: Vec<(isize, isize)> = (-r..=r).flat_map(|dy| (-r..=r).map(move |dx| (dx, dy))).collect();
-    let scored: Vec<(f32, isize, isize)> = shifts
-        .par_iter()
-        .filter_map(|&(dx, dy)| {
-            let (x0, x1) = (0.max(-dx), w.min(w - dx));
-            let (y0, y1) = (0.max(-dy), h.min(h - dy));
-            if (x1 - x0) * (y1 - y0) * 2 < w * h {
-                return None;
-            }
-            let (mut ts, mut ss, mut st) = (0.0f32, 0.0f32, 0.0f32);
-            for y in y0..y1 {
-                let (tr, sr) = (t.row(y as usize), s.row((y + dy) as usize));
-                for x in x0..x1 {
-                    let (a, b) = (tr[x as usize], sr[(x + dx) as usize]);
-                    ts += a * a;
-                    ss += b * b;
-                    st += a * b;
+/// Normalised correlation from its sums, `None` without edges.
+fn correlation(ts: f32, ss: f32, st: f32) -> Option<f32> {
+    let den = (ts * ss).sqrt();
+    (den > 1e-12).then(|| st / den)
+}
+
+/// The gradient-magnitude images of a target and a source at one (coarse) pyramid level.
+pub(super) struct Edges {
+    target: GrayImage,
+    source: GrayImage,
+}
+
+impl Edges {
+    /// Edges of both images; they must have the same size.
+    pub fn new(target: &GrayImage, source: &GrayImage) -> Self {
+        let (target, source) = rayon::join(|| edges(target), || edges(source));
+        Self { target, source }
+    }
+
+    /// Integer translation `d` (within `±radius` pixels) maximising the normalised correlation of
+    /// `target(x)` and `source(x + d)` over their overlap, which must cover at least half of the image;
+    /// `None` when no shift qualifies or the images carry no edges.
+    pub fn best_translation(&self, radius: usize) -> Option<[f32; 2]> {
+        let (t, s) = (&self.target, &self.source);
+        let (w, h) = (t.width() as isize, t.height() as isize);
+        let r = radius as isize;
+        let shifts: Vec<(isize, isize)> = (-r..=r).flat_map(|dy| (-r..=r).map(move |dx| (dx, dy))).collect();
+        let scored: Vec<(f32, isize, isize)> = shifts
+            .par_iter()
+            .filter_map(|&(dx, dy)| {
+                let (x0, x1) = (0.max(-dx), w.min(w - dx));
+                let (y0, y1) = (0.max(-dy), h.min(h - dy));
+                if (x1 - x0) * (y1 - y0) * 2 < w * h {
+                    return None;
                 }
-            }
-            let den = (ts * ss).sqrt();
-            (den > 1e-12).then(|| (st / den, dx, dy))
-        })
-        .collect();
-    let best = scored.into_iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
-    (best.0 > 0.0).then_some([best.1 as f32, best.2 as f32])
+                let (mut ts, mut ss, mut st) = (0.0f32, 0.0f32, 0.0f32);
+                for y in y0..y1 {
+                    let (tr, sr) = (t.row(y as usize), s.row((y + dy) as usize));
+                    for x in x0..x1 {
+                        let (a, b) = (tr[x as usize], sr[(x + dx) as usize]);
+                        ts += a * a;
+                        ss += b * b;
+                        st += a * b;
+                    }
+                }
+                correlation(ts, ss, st).map(|c| (c, dx, dy))
+            })
+            .collect();
+        let best = scored.into_iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
+        (best.0 > 0.0).then_some([best.1 as f32, best.2 as f32])
+    }
+
+    /// The same correlation for a homography `h` (target → source pixels of this level): `target(x)`
+    /// against `source(h(x))` over the pixels `h` keeps inside the source, at least half of the image.
+    pub fn score(&self, h: &Homography) -> Option<f32> {
+        let (t, s) = (&self.target, &self.source);
+        let sums = (0..t.height())
+            .into_par_iter()
+            .map(|y| {
+                let (mut ts, mut ss, mut st, mut n) = (0.0f32, 0.0f32, 0.0f32, 0usize);
+                for (x, &a) in t.row(y).iter().enumerate() {
+                    let Some(q) = h.apply([x as f64, y as f64]) else { continue };
+                    if let Some(b) = s.sample(q[0] as f32, q[1] as f32) {
+                        ts += a * a;
+                        ss += b * b;
+                        st += a * b;
+                        n += 1;
+                    }
+                }
+                (ts, ss, st, n)
+            })
+            .reduce(|| (0.0, 0.0, 0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2, a.3 + b.3));
+        let (ts, ss, st, n) = sums;
+        if n * 2 < t.width() * t.height() {
+            return None;
+        }
+        correlation(ts, ss, st)
+    }
 }
 
 #[cfg(test)]
@@ -63,7 +116,15 @@ mod tests {
         };
         let source = GrayImage::from_fn(80, 60, |x, y| scene(x as f32, y as f32));
         let target = GrayImage::from_fn(80, 60, |x, y| scene(x as f32 + 5.0, y as f32 - 3.0));
-        assert_eq!(best_translation(&target, &source, 10), Some([5.0, -3.0]));
-        assert_eq!(best_translation(&GrayImage::new(80, 60, 0.5), &source, 10), None);
+        let edges = Edges::new(&target, &source);
+        assert_eq!(edges.best_translation(10), Some([5.0, -3.0]));
+        assert_eq!(Edges::new(&GrayImage::new(80, 60, 0.5), &source).best_translation(10), None);
+        // Scoring a homography agrees: the true shift beats a wrong one and the identity.
+        let right = edges.score(&Homography::translation(5.0, -3.0)).unwrap();
+        assert!(right > 0.99, "{right}");
+        assert!(right > edges.score(&Homography::translation(-4.0, 2.0)).unwrap());
+        assert!(right > edges.score(&Homography::identity()).unwrap());
+        // A homography that maps most of the target outside the source is not scored.
+        assert_eq!(edges.score(&Homography::translation(60.0, 0.0)), None);
     }
 }

@@ -4,9 +4,10 @@
 //! DIS is fast because each patch's Gauss–Newton Hessian comes from the fixed template (inverse search),
 //! and accurate enough for viewpoint offsets of a few degrees when run coarse-to-fine:
 //!
-//! 1. both frames go into factor-2 pyramids; without a caller prior, an exhaustive search of the dominant
-//!    translation on a coarse level's edges stands in for one (an addition to DIS: fine indoor textures
-//!    vanish at the coarsest levels, so a yaw offset of tens of pixels is otherwise missed);
+//! 1. both frames go into factor-2 pyramids; an exhaustive search of the dominant translation on a coarse
+//!    level's edges stands in for a caller prior, or replaces one that explains those edges worse (an
+//!    addition to DIS: fine indoor textures vanish at the coarsest levels, so a yaw offset of tens of
+//!    pixels is otherwise missed, and a prior from descriptor matches can lock onto a repeated texture);
 //! 2. at each level, from coarsest to [`DisParams::finest_level`], patches on a regular grid are refined by
 //!    inverse-compositional Lucas–Kanade, starting from the coarser level's flow and from the displacement
 //!    the homography prior predicts, whichever fits better; the Gauss–Newton step is damped where the
@@ -32,6 +33,7 @@ use super::filter::{gaussian_blur, sobel};
 use super::image::{GrayImage, Image};
 use super::pyramid::Pyramid;
 use super::ransac::Homography;
+use super::resize::resize_bilinear;
 use densify::{PatchGrid, densify, propagate};
 use patch::{Template, axis_origins};
 use rayon::prelude::*;
@@ -104,6 +106,17 @@ fn upsample(flow: &FlowField, w: usize, h: usize, factor: f32) -> FlowField {
     Image::from_vec(w, h, out).expect("same size")
 }
 
+/// `flow` resampled to `width × height` (pixel centres aligned, as [`resize_bilinear`] resizes the frames
+/// a model sees) with its vectors scaled by the size ratio per axis: the flow of a model that ran on
+/// resized frames, in pixels of the frames themselves.
+pub fn rescale(flow: &FlowField, width: usize, height: usize) -> FlowField {
+    if (flow.width(), flow.height()) == (width, height) || flow.width() == 0 || flow.height() == 0 {
+        return flow.clone();
+    }
+    let (sx, sy) = (width as f32 / flow.width() as f32, height as f32 / flow.height() as f32);
+    resize_bilinear(flow, width, height).map(|[dx, dy]| [dx * sx, dy * sy])
+}
+
 /// Displacement that homography `h` (target → source) predicts at `p`.
 fn prior_flow(h: &Homography, p: [f32; 2]) -> Option<[f32; 2]> {
     let q = h.apply([f64::from(p[0]), f64::from(p[1])])?;
@@ -140,11 +153,30 @@ fn level_flow(
     variational::refine(target, source, &dense, params.variational_alpha, params.variational_iterations)
 }
 
+/// The homography (full resolution) that seeds the pyramid: the caller's `prior` or the global translation,
+/// whichever correlates the edges of [`DisParams::global_search_level`] better; `None` when neither exists.
+fn seed(tp: &Pyramid, sp: &Pyramid, prior: Option<&Homography>, params: &DisParams) -> Option<Homography> {
+    let l = params.global_search_level.min(tp.len() - 1);
+    let edges = global::Edges::new(tp.level(l), sp.level(l));
+    let s = f64::from(1u32 << l);
+    let searched = (params.global_search_radius > 0)
+        .then(|| edges.best_translation(params.global_search_radius))
+        .flatten()
+        .map(|d| Homography::translation(f64::from(d[0]) * s, f64::from(d[1]) * s));
+    let candidates: Vec<Homography> = prior.copied().into_iter().chain(searched).collect();
+    if candidates.len() < 2 {
+        return candidates.into_iter().next();
+    }
+    let score = |h: &Homography| edges.score(&h.scaled(1.0 / s)).unwrap_or(f32::NEG_INFINITY);
+    candidates.into_iter().map(|h| (score(&h), h)).max_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, h)| h)
+}
+
 /// Dense flow from `target` (live) to `source` (reference): `source_xy = target_xy + flow`.
 ///
 /// `prior`, when given, is a homography taking target pixels to source pixels (full resolution); it seeds
-/// the coarsest level and competes with the coarse-to-fine initialisation of every patch. Without one, a
-/// global translation search (see [`DisParams::global_search_radius`]) provides it. Both images must
+/// the coarsest level and competes with the coarse-to-fine initialisation of every patch, unless a global
+/// translation search (see [`DisParams::global_search_radius`]) explains the coarse edges better, in which
+/// case the translation takes its place (as it does when there is no prior). Both images must
 /// have the same size; otherwise the result is a zero flow of the target's size.
 pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homography>, params: &DisParams) -> FlowField {
     let (w, h) = (target.width(), target.height());
@@ -159,18 +191,8 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
     );
     let coarsest = tp.len() - 1;
     let finest = params.finest_level.min(coarsest);
-    let searched = match prior {
-        Some(_) => None,
-        None if params.global_search_radius > 0 => {
-            let l = params.global_search_level.min(coarsest);
-            global::best_translation(tp.level(l), sp.level(l), params.global_search_radius).map(|d| {
-                let s = f64::from(1u32 << l);
-                Homography::translation(f64::from(d[0]) * s, f64::from(d[1]) * s)
-            })
-        }
-        None => None,
-    };
-    let prior = prior.or(searched.as_ref());
+    let prior = seed(&tp, &sp, prior, params);
+    let prior = prior.as_ref();
     let mut flow: Option<FlowField> = None;
     for l in (finest..=coarsest).rev() {
         let (tl, sl) = (tp.level(l), sp.level(l));

@@ -133,3 +133,39 @@ fn the_global_search_recovers_a_large_shift_without_a_prior() {
     }
     assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
 }
+
+#[test]
+fn rescaling_a_flow_maps_the_same_correspondences_at_the_new_size() {
+    // An affine flow at 32×24 (f(x) = a·x + b) rescaled to 64×48 must move each pixel centre to where the
+    // half-size flow sends the corresponding centre: x' = 2x + 0.5 ↔ x, so f'(x') = 2 f(x).
+    let small = FlowField::from_fn(32, 24, |x, y| [0.1 * x as f32 + 1.0, -0.05 * y as f32 - 2.0]);
+    let big = rescale(&small, 64, 48);
+    assert_eq!((big.width(), big.height()), (64, 48));
+    for (x, y) in [(10usize, 8usize), (40, 30), (63, 47)] {
+        let (sx, sy) =
+            (((x as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, 31.0), ((y as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, 23.0));
+        let want = [2.0 * (0.1 * sx + 1.0), 2.0 * (-0.05 * sy - 2.0)];
+        let got = big.get(x, y);
+        assert!((got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4, "{got:?} vs {want:?} at {x},{y}");
+    }
+    assert_eq!(rescale(&small, 32, 24), small);
+}
+
+#[test]
+fn a_prior_that_explains_the_edges_worse_than_the_global_search_is_replaced() {
+    // A descriptor prior locked onto the wrong repetition of a texture: the translation search wins.
+    let (dx, dy) = (30.0f32, -12.0f32);
+    let source = render(192, 144, |x, y| [x, y]);
+    let target = render(192, 144, |x, y| [x + dx, y + dy]);
+    let wrong = Homography::translation(-50.0, 20.0);
+    let flow = dense_flow(&target, &source, Some(&wrong), &DisParams::default());
+    let (mut s, mut n) = (0.0, 0);
+    for y in 20..130 {
+        for x in 8..150 {
+            let f = flow.get(x, y);
+            s += (f[0] - dx).hypot(f[1] - dy);
+            n += 1;
+        }
+    }
+    assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
+}
