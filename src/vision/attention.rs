@@ -13,7 +13,7 @@
 //! The all-pairs similarities are one matrix product per reference (nalgebra's
 //! blocked GEMM), and references are matched in parallel.
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DMatrixView};
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
@@ -101,10 +101,12 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
     if n == 0 || m == 0 {
         return Vec::new();
     }
-    // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous.
-    let am = DMatrix::from_column_slice(d, n, a.as_slice());
+    // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous. Aᵀ is a
+    // strided view, so the product goes to nalgebra's blocked GEMM (matrixmultiply), about four times
+    // faster here than `tr_mul`'s dot product per entry.
+    let at = DMatrixView::from_slice_with_strides(a.as_slice(), n, d, d, 1);
     let bm = DMatrix::from_column_slice(d, m, b.as_slice());
-    let sim = am.tr_mul(&bm);
+    let sim = at * bm;
     let mut best_in_b = vec![(0usize, f32::NEG_INFINITY); n];
     let mut best_in_a = vec![0usize; m];
     for (j, column) in sim.as_slice().chunks_exact(n).enumerate() {
