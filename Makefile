@@ -81,7 +81,7 @@ CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
 	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector \
-	fixtures
+	quantize-detector fixtures
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -188,6 +188,12 @@ export-descriptor: $(VPY) eval-descriptor ## models/patch_descriptor.onnx (re-ev
 
 rescore-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json ## Re-choose the shipped detector's scoring on its validation site (weights unchanged)
 	cd training && $(VPY) -m changedet_training.rescore --model ../models/change_detector.onnx --domains flooring \
+	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
+
+quantize-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json ## int8 copy of the shipped detector (the default), calibrated and rescored on its validation site
+	cd training && $(VPY) -m changedet_training.quantize --model ../models/change_detector.onnx --domains flooring \
+	  --calibration $(MODEL_DATA)/pre-flooring-$(VAL_SITE) --out ../models/change_detector_int8.onnx
+	cd training && $(VPY) -m changedet_training.rescore --model ../models/change_detector_int8.onnx --domains flooring \
 	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
 
 export-detector: $(VPY) ## models/change_detector.onnx from `make train-detector` (threshold from its validation)

@@ -328,6 +328,22 @@ mod tests {
         assert_eq!((prob.width(), prob.height()), (512, 384));
         assert!(prob.data().iter().all(|p| (0.0..=1.0).contains(p)));
         assert!(detector.predict(&image, &image, &Mask::new(40, 20, true)).is_err());
+
+        // The float32 detector the default is quantised from fits the same contract.
+        let float = Models::load(&InferenceConfig {
+            descriptor_model: String::new(),
+            detector_model: "models/change_detector.onnx".into(),
+            ..config
+        })
+        .unwrap();
+        let float = float.detector.as_ref().unwrap();
+        assert_eq!(
+            (float.input, float.attention_grid, float.polarity),
+            (detector.input, detector.attention_grid, detector.polarity)
+        );
+        // (Their outputs agree on real frames, not on this synthetic pattern, which lies far outside the
+        // int8 model's calibrated ranges: tests/detection.rs runs the default on simulator frames.)
+        assert!(float.predict(&image, &image, &Mask::new(40, 30, true)).is_ok());
     }
 
     /// The contract fixture of `training/changedet_training/fixtures.py`: a 320×240 aligner whose flow is

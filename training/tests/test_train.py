@@ -200,3 +200,31 @@ def test_rescore_rewrites_the_scoring_of_an_exported_detector_and_keeps_its_weig
     feeds = {k: v.numpy() for k, v in inputs.items()}
     run = lambda path: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
     assert np.array_equal(run(model), run(rescored))
+
+
+def test_quantize_keeps_the_contract_and_stays_close_to_the_float_model(tiny_dataset, tmp_path):
+    import numpy as np
+    import onnx
+    import onnxruntime as ort
+
+    from changedet_training import quantize
+    from changedet_training.export import export_detector
+    from changedet_training.models.cscdnet_lite import cscdnet_lite
+
+    pre = tmp_path / "pre"
+    fake_preprocess(tiny_dataset, pre)
+    torch.manual_seed(0)
+    model, int8 = tmp_path / "det.onnx", tmp_path / "det-int8.onnx"
+    inputs = export_detector(cscdnet_lite(), model, "unexplained", {"changedet.threshold": "0.4"})
+    quantize.quantize(model, pre, ["flooring"], frames=2, out=int8)
+
+    proto = onnx.load(str(int8))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["changedet.kind"] == "change_detector" and meta["changedet.threshold"] == "0.4"
+    assert json.loads(meta["changedet.quantization"])["calibration_frames"] == 2
+    assert any(n.op_type == "QuantizeLinear" for n in proto.graph.node)
+    session = lambda path: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session(int8).get_inputs()] == [i.name for i in session(model).get_inputs()]
+    feeds = {k: v.numpy() for k, v in inputs.items()}
+    (p32,), (p8,) = session(model).run(None, feeds), session(int8).run(None, feeds)
+    assert p8.shape == p32.shape and float(np.abs(p8 - p32).mean()) < 0.05, float(np.abs(p8 - p32).mean())
