@@ -44,13 +44,7 @@ class Calibration(CalibrationDataReader):
 def quantize(model: Path, calibration: Path, domains: list[str], frames: int, out: Path) -> dict[str, str]:
     """Writes the int8 model to ``out``; returns its metadata."""
     meta = {p.key: p.value for p in onnx.load(str(model), load_external_data=False).metadata_props}
-    if meta.get("changedet.kind") != "change_detector":
-        raise SystemExit(f"{model} is not a change detector (changedet.kind = {meta.get('changedet.kind')!r})")
-    size = (int(meta["changedet.input_height"]), int(meta["changedet.input_width"]))
-    grid = tuple(int(v) for v in meta["changedet.attention_grid"].split("x"))
-    samples, manifest = preprocessed.load_samples(calibration, domains, meta["changedet.polarity"], size, grid)
-    if not samples:
-        raise SystemExit(f"{calibration} has no frames of {domains}")
+    samples, manifest = preprocessed.detector_samples(meta, calibration, domains)
     chosen = samples[:: max(1, len(samples) // frames)][:frames]
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"

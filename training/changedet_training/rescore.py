@@ -49,13 +49,7 @@ def rescore(model: Path, val_preprocessed: Path, domains: list[str], out: Path, 
     """Writes ``out`` (may be ``model``) with new ``changedet.metrics`` and scoring keys; returns the metrics."""
     proto = onnx.load(str(model))
     meta = {p.key: p.value for p in proto.metadata_props}
-    if meta.get("changedet.kind") != "change_detector":
-        raise SystemExit(f"{model} is not a change detector (changedet.kind = {meta.get('changedet.kind')!r})")
-    size = (int(meta["changedet.input_height"]), int(meta["changedet.input_width"]))
-    grid = tuple(int(v) for v in meta["changedet.attention_grid"].split("x"))
-    val, manifest = preprocessed.load_samples(val_preprocessed, domains, meta["changedet.polarity"], size, grid)
-    if not val:
-        raise SystemExit(f"{val_preprocessed} has no frames of {domains}")
+    val, manifest = preprocessed.detector_samples(meta, val_preprocessed, domains)
     measured = pixel_metrics(
         OnnxDetector(model, threads), val, batch, preprocessed.collate, preprocessed.certainty
     )

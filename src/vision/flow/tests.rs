@@ -117,21 +117,28 @@ fn pure_shift_is_forward_backward_consistent_and_certain() {
     assert!(a.uncertainty.data().iter().all(|u| (0.0..=1.0).contains(u)));
 }
 
+/// Mean EPE of a 192×144 flow against the constant shift `d` = (30, −12) px, over the pixels whose
+/// correspondence stays inside the source.
+fn shifted_view_epe(flow: &FlowField, d: [f32; 2]) -> f32 {
+    let (mut s, mut n) = (0.0, 0);
+    for y in 20..130 {
+        for x in 8..150 {
+            let f = flow.get(x, y);
+            s += (f[0] - d[0]).hypot(f[1] - d[1]);
+            n += 1;
+        }
+    }
+    s / n as f32
+}
+
 #[test]
 fn the_global_search_recovers_a_large_shift_without_a_prior() {
     let (dx, dy) = (30.0f32, -12.0f32);
     let source = render(192, 144, |x, y| [x, y]);
     let target = render(192, 144, |x, y| [x + dx, y + dy]);
     let flow = dense_flow(&target, &source, None, &DisParams::default());
-    let (mut s, mut n) = (0.0, 0);
-    for y in 20..130 {
-        for x in 8..150 {
-            let f = flow.get(x, y);
-            s += (f[0] - dx).hypot(f[1] - dy);
-            n += 1;
-        }
-    }
-    assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
+    let epe = shifted_view_epe(&flow, [dx, dy]);
+    assert!(epe < 0.3, "EPE {epe}");
 }
 
 #[test]
@@ -159,13 +166,6 @@ fn a_prior_that_explains_the_edges_worse_than_the_global_search_is_replaced() {
     let target = render(192, 144, |x, y| [x + dx, y + dy]);
     let wrong = Homography::translation(-50.0, 20.0);
     let flow = dense_flow(&target, &source, Some(&wrong), &DisParams::default());
-    let (mut s, mut n) = (0.0, 0);
-    for y in 20..130 {
-        for x in 8..150 {
-            let f = flow.get(x, y);
-            s += (f[0] - dx).hypot(f[1] - dy);
-            n += 1;
-        }
-    }
-    assert!(s / (n as f32) < 0.3, "EPE {}", s / n as f32);
+    let epe = shifted_view_epe(&flow, [dx, dy]);
+    assert!(epe < 0.3, "EPE {epe}");
 }

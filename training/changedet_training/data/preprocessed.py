@@ -87,6 +87,22 @@ def load_samples(
     return samples, manifest
 
 
+def detector_samples(
+    meta: dict[str, str], root: Path, domains: list[str]
+) -> tuple[list[StoredSample], dict]:
+    """The samples of a preprocess output as the exported change detector with metadata ``meta`` takes
+    them (its input size, attention grid and polarity); stops with a message when ``meta`` is not a
+    change detector's or the output has no frames of ``domains``."""
+    if meta.get("changedet.kind") != "change_detector":
+        raise SystemExit(f"not a change detector (changedet.kind = {meta.get('changedet.kind')!r})")
+    size = (int(meta["changedet.input_height"]), int(meta["changedet.input_width"]))
+    grid = tuple(int(v) for v in meta["changedet.attention_grid"].split("x"))
+    samples, manifest = load_samples(root, domains, meta["changedet.polarity"], size, grid)
+    if not samples:
+        raise SystemExit(f"{root} has no frames of {domains}")
+    return samples, manifest
+
+
 def certainty(samples: list[StoredSample]) -> torch.Tensor:
     """[N,H,W] in [0,1]: 1 − the alignment uncertainty, the factor the service multiplies the probability by."""
     return torch.stack([s.certainty for s in samples]).float() / 255.0
