@@ -137,6 +137,10 @@ pub fn prepare(
         let warped = timings.time("warp", || warp(&reference, &flow)).map_err(|e| e.to_string())?;
         let image =
             RgbImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { warped.image.get(x, y) } else { [0.0; 3] });
+        // A correspondence that leaves the reference is never reliable, whatever the aligner says (DIS
+        // already says so; a learned aligner need not).
+        let uncertainty =
+            GrayImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { uncertainty.get(x, y) } else { 1.0 });
         (image, uncertainty)
     } else {
         (reference, GrayImage::new(w, h, 0.0))
@@ -176,7 +180,8 @@ mod tests {
     use crate::inference::{Models, init_runtime};
 
     /// With a learned aligner configured, stage 1 is its flow and its uncertainty: the warp follows the
-    /// fixture's constant (8, −4) px at the working size, and identical frames are certain everywhere.
+    /// fixture's constant (8, −4) px at the working size, and identical frames are certain wherever the
+    /// correspondence stays inside the reference.
     #[test]
     fn a_configured_aligner_replaces_dis() {
         let config = Config::defaults().inference;
@@ -197,14 +202,15 @@ mod tests {
         let prepared =
             prepare(descriptor, models.aligner.as_ref(), &frame, &frame, &[], &settings, &mut timings).unwrap();
         assert!(timings.0.iter().any(|t| t.stage == "alignment"));
-        assert!(prepared.uncertainty.data().iter().all(|&u| u == 0.0));
         for (x, y) in [(100, 100), (300, 200), (631, 479)] {
             let (got, want) = (prepared.warped.get(x, y), frame.get(x + 8, y - 4));
             assert!(got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-4), "{got:?} vs {want:?} at {x},{y}");
+            assert_eq!(prepared.uncertainty.get(x, y), 0.0, "at {x},{y}");
         }
-        // The correspondence leaves the reference: no reference content there.
+        // The correspondence leaves the reference: no reference content there, and no certainty.
         for (x, y) in [(632, 100), (100, 3)] {
             assert_eq!(prepared.warped.get(x, y), [0.0; 3], "at {x},{y}");
+            assert_eq!(prepared.uncertainty.get(x, y), 1.0, "at {x},{y}");
         }
     }
 }

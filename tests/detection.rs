@@ -460,13 +460,24 @@ async fn a_configured_aligner_takes_over_stage_one() {
     register_references(&server).await;
 
     // Its uncertainty is what the product uses: zero for a reference sent as live at its own pose (so the
-    // product changes nothing), positive where a live frame with new objects differs from its reference.
+    // product changes nothing) except where the (8, −4) px shift leaves the reference (x ≥ 632 or y < 4 of
+    // the 640×480 frame: fully uncertain, so no confidence), positive where a live frame with new objects
+    // differs from its reference.
     let (_, unchanged) = &references_near_live()[0];
     let options = |product: bool| json!({"return_probability": true, "uncertainty": product});
     let (status, same_with) = detect(&server, unchanged, options(true)).await;
     assert_eq!(status, 201, "{same_with}");
     let (_, same_without) = detect(&server, unchanged, options(false)).await;
-    assert_eq!(same_with["probability_png"], same_without["probability_png"]);
+    let (p, q) = (png_field(&same_with, "probability_png"), png_field(&same_without, "probability_png"));
+    for (x, y, a) in p.enumerate_pixels() {
+        let b = q.get_pixel(x, y)[0];
+        // (A one-pixel band at the border is left out: the rescaled shift is 8 px up to float rounding.)
+        if x < 631 && y > 4 {
+            assert_eq!(a[0], b, "at {x},{y}: the product changed a certain pixel");
+        } else if x > 632 || y < 3 {
+            assert_eq!(a[0], 0, "at {x},{y}: confidence where the correspondence leaves the reference");
+        }
+    }
 
     let live = &runs(RunKind::Live)[0].1;
     let (status, with) = detect(&server, live, options(true)).await;
