@@ -1,12 +1,13 @@
 """8-bit quantisation of an exported change detector, calibrated on ``changedet preprocess`` output.
 
-The change detector is the largest single cost of a detection on CPU (about 250 ms of the 2-core machine's
-≈ 550 ms at 512×384). ONNX Runtime's static quantisation turns its convolutions into int8 kernels (QDQ
-format, weights per output channel, activations unsigned per tensor), which run about three times faster
-on CPUs with VNNI. Activation ranges are calibrated on real detector inputs — live frame, warped reference
-and attention from the pipeline — of a site that is not a test site; the file keeps every ``changedet.*``
-key of the source model and gets ``changedet.quantization``. Re-choose its scoring afterwards with
-``changedet_training.rescore``, since quantisation moves the probabilities a little.
+The change detector is the largest single cost of a detection on CPU (about 240 ms of the 2-core machine's
+≈ 540 ms at 512×384). ONNX Runtime's static quantisation turns it into int8 kernels (QDQ format, weights
+per output channel, activations unsigned per tensor): 150 ms instead of 235 ms per call here
+(models/README.md), with the same validation and test F1. Activation ranges are calibrated on real
+detector inputs — live frame, warped reference and attention from the pipeline — of a site that is not a
+test site; the file keeps every ``changedet.*`` key of the source model and gets
+``changedet.quantization``. Re-choose its scoring afterwards with ``changedet_training.rescore``, since
+quantisation moves the probabilities a little.
 
     python -m changedet_training.quantize --model ../models/change_detector.onnx \
         --calibration ../data/training/pre-flooring-15 --out ../data/training/change_detector_int8.onnx
