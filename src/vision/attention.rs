@@ -102,8 +102,9 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
         return Vec::new();
     }
     // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous. Aᵀ is a
-    // strided view, so the product goes to nalgebra's blocked GEMM (matrixmultiply), about four times
-    // faster here than `tr_mul`'s dot product per entry.
+    // strided view, so the product goes to nalgebra's blocked GEMM (matrixmultiply): MNN + RANSAC over 21
+    // references took 98–100 ms instead of 654–675 ms with `tr_mul`'s dot product per entry
+    // (benches/README.md).
     let at = DMatrixView::from_slice_with_strides(a.as_slice(), n, d, d, 1);
     let bm = DMatrix::from_column_slice(d, m, b.as_slice());
     let sim = at * bm;
