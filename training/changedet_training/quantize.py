@@ -45,7 +45,7 @@ class Calibration(CalibrationDataReader):
 def quantize(model: Path, calibration: Path, domains: list[str], frames: int, out: Path) -> dict[str, str]:
     """Writes the int8 model to ``out``; returns its metadata."""
     meta = {p.key: p.value for p in onnx.load(str(model), load_external_data=False).metadata_props}
-    samples, manifest = preprocessed.detector_samples(meta, calibration, domains)
+    samples, manifest = preprocessed.detector_samples(model, meta, calibration, domains)
     chosen = samples[:: max(1, len(samples) // frames)][:frames]
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"

@@ -49,7 +49,7 @@ def rescore(model: Path, val_preprocessed: Path, domains: list[str], out: Path, 
     """Writes ``out`` (may be ``model``) with new ``changedet.metrics`` and scoring keys; returns the metrics."""
     proto = onnx.load(str(model))
     meta = {p.key: p.value for p in proto.metadata_props}
-    val, manifest = preprocessed.detector_samples(meta, val_preprocessed, domains)
+    val, manifest = preprocessed.detector_samples(model, meta, val_preprocessed, domains)
     measured = pixel_metrics(
         OnnxDetector(model, threads), val, batch, preprocessed.collate, preprocessed.certainty
     )

@@ -88,13 +88,13 @@ def load_samples(
 
 
 def detector_samples(
-    meta: dict[str, str], root: Path, domains: list[str]
+    model: Path, meta: dict[str, str], root: Path, domains: list[str]
 ) -> tuple[list[StoredSample], dict]:
-    """The samples of a preprocess output as the exported change detector with metadata ``meta`` takes
-    them (its input size, attention grid and polarity); stops with a message when ``meta`` is not a
-    change detector's or the output has no frames of ``domains``."""
+    """The samples of a preprocess output as the exported change detector ``model`` (metadata ``meta``)
+    takes them (its input size, attention grid and polarity); stops with a message when ``model`` is not a
+    change detector or the output has no frames of ``domains``."""
     if meta.get("changedet.kind") != "change_detector":
-        raise SystemExit(f"not a change detector (changedet.kind = {meta.get('changedet.kind')!r})")
+        raise SystemExit(f"{model} is not a change detector (changedet.kind = {meta.get('changedet.kind')!r})")
     size = (int(meta["changedet.input_height"]), int(meta["changedet.input_width"]))
     grid = tuple(int(v) for v in meta["changedet.attention_grid"].split("x"))
     samples, manifest = load_samples(root, domains, meta["changedet.polarity"], size, grid)
