@@ -176,18 +176,18 @@ pub fn detect(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{Config, InferenceConfig};
-    use crate::inference::{Models, init_runtime};
+    use crate::config::InferenceConfig;
+    use crate::inference::Models;
+    use crate::inference::testing::{ALIGNER_FIXTURE, inference_config};
 
     /// With a learned aligner configured, stage 1 is its flow and its uncertainty: the warp follows the
     /// fixture's constant (8, −4) px at the working size, and identical frames are certain wherever the
     /// correspondence stays inside the reference.
     #[test]
     fn a_configured_aligner_replaces_dis() {
-        let config = Config::defaults().inference;
-        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
-        let aligner_model = "tests/fixtures/aligner_constant_shift.onnx".into();
-        let models = Models::load(&InferenceConfig { detector_model: String::new(), aligner_model, ..config }).unwrap();
+        let aligner_model = ALIGNER_FIXTURE.into();
+        let config = InferenceConfig { detector_model: String::new(), aligner_model, ..inference_config() };
+        let models = Models::load(&config).unwrap();
         let descriptor = models.descriptor.as_ref().unwrap();
         let pattern = |x: usize, y: usize| ((x * 7 + y * 3) % 11) as f32 / 11.0;
         let frame = RgbImage::from_fn(640, 480, |x, y| [x as f32 / 640.0, y as f32 / 480.0, pattern(x, y)]);

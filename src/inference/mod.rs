@@ -16,3 +16,20 @@ mod runtime;
 pub use contract::{CONTRACT_VERSION, DEFAULT_THRESHOLD, ModelKind, Scoring};
 pub use models::{Aligner, ChangeDetector, ModelInfo, Models, PatchDescriptor};
 pub use runtime::{RuntimeInfo, init_runtime};
+
+/// What the unit tests that run real models share.
+#[cfg(test)]
+pub(crate) mod testing {
+    use crate::config::{Config, InferenceConfig};
+
+    /// The contract fixture of `training/changedet_training/fixtures.py` (`make fixtures`): a 320×240
+    /// aligner whose flow is (4, −2) px everywhere and whose uncertainty is 4 · |live − reference|.
+    pub const ALIGNER_FIXTURE: &str = "tests/fixtures/aligner_constant_shift.onnx";
+
+    /// The embedded default `[inference]` (the shipped models) with ONNX Runtime initialised.
+    pub fn inference_config() -> InferenceConfig {
+        let config = Config::defaults().inference;
+        super::init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
+        config
+    }
+}

@@ -302,14 +302,13 @@ impl Models {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{Config, InferenceConfig};
-    use crate::inference::init_runtime;
+    use crate::config::InferenceConfig;
+    use crate::inference::testing::{ALIGNER_FIXTURE, inference_config};
 
     /// Every shipped model loads through ort, fits its contract and computes what the contract says.
     #[test]
     fn the_shipped_models_fit_their_contracts_and_run() {
-        let config = Config::defaults().inference;
-        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
+        let config = inference_config();
         let models = Models::load(&config).unwrap();
         let descriptor = models.descriptor.as_ref().unwrap();
         assert_eq!((descriptor.input, descriptor.stride, descriptor.dim), ((640, 480), 16, 128));
@@ -346,18 +345,12 @@ mod tests {
         assert!(float.predict(&image, &image, &Mask::new(40, 30, true)).is_ok());
     }
 
-    /// The contract fixture of `training/changedet_training/fixtures.py`: a 320×240 aligner whose flow is
-    /// (4, −2) px everywhere and whose uncertainty is 4 · |live − reference|.
-    const ALIGNER_FIXTURE: &str = "tests/fixtures/aligner_constant_shift.onnx";
-
     fn aligner_only(path: &str) -> InferenceConfig {
-        let config = Config::defaults().inference;
-        init_runtime(&config).expect("ONNX Runtime (run through `make test`, which sets ORT_DYLIB_PATH)");
         InferenceConfig {
             descriptor_model: String::new(),
             detector_model: String::new(),
             aligner_model: path.into(),
-            ..config
+            ..inference_config()
         }
     }
 
