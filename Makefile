@@ -149,10 +149,11 @@ $(foreach d,$(TRAIN_DOMAINS),$(eval $(call domain_site_rules,$(d))))
 domain_pre = $(MODEL_DATA)/pre-$(1)/preprocess.json $(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/pre-$(1)-$(s)/preprocess.json)
 
 # The shipped recipe (training/changedet_training/train_detector.py says why each part is there): class-
-# weighted cross-entropy + Dice, aligned 192x256 crops, Adam 1e-3 with cosine decay; one thread per run so
-# a proposed model and its baseline train side by side (`make -j2 train-detector train-detector-baseline`).
+# weighted cross-entropy + Dice, aligned 192x256 crops, objects pasted into both frames (no change) or the
+# live frame (change), Adam 1e-3 with cosine decay; one thread per run so a proposed model and its baseline
+# train side by side (`make -j2 train-detector train-detector-baseline`).
 DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop 192x256 --change-weight auto \
-	--dice 1 --lr 1e-3 --lr-schedule cosine --threads 1
+	--dice 1 --augment-shared 0.5 --augment-appear 0.25 --lr 1e-3 --lr-schedule cosine --threads 1
 DETECTOR_STEPS ?= 1000
 # $(call train_domain,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
 train_domain = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline --domains $(1) \

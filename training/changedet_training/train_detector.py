@@ -1,15 +1,16 @@
 """Training of the change detector (CSCDNet or its light variant) with pixel-wise cross-entropy.
 
 CSCDNet's recipe is the default: 2-class softmax cross-entropy per pixel, Adam at 1e-4, whole frames.
-What the shipped detector uses on top (``losses.py`` and ``data/crops.py`` say why): ``--change-weight``
-(``auto``: the background/change pixel ratio of the training set, at most ``AUTO_WEIGHT_CAP``), ``--dice``,
-``--crop`` (aligned random crops, more steps per CPU-minute) and ``--lr-schedule cosine`` (decay to 0 by the
-last step, computed from the step so a resumed run continues it). Seeded; the run directory holds a
-resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel precision/recall/F1 on the
-validation run at 0.5 and at the threshold of 0.01–0.95 that maximises F1 there, scored both ways the
-service can score (probability × alignment certainty, and probability alone, for the pipeline source; see
-``pixel_metrics``): the export records the better scoring as ``changedet.uncertainty_product`` and each
-scoring's threshold; test sites never choose them.
+What the shipped detector uses on top (``losses.py``, ``data/crops.py`` and ``data/augment.py`` say why):
+``--change-weight`` (``auto``: the background/change pixel ratio of the training set, at most
+``AUTO_WEIGHT_CAP``), ``--dice``, ``--crop`` (aligned random crops, more steps per CPU-minute),
+``--lr-schedule cosine`` (decay to 0 by the last step, computed from the step so a resumed run continues
+it) and ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
+frame only). Seeded; the run directory holds a resumable ``last.pt``, ``train.log`` and, at the end,
+``metrics.json``: pixel precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
+that maximises F1 there, scored both ways the service can score (probability × alignment certainty, and
+probability alone, for the pipeline source; see ``pixel_metrics``): the export records the better scoring
+as ``changedet.uncertainty_product`` and each scoring's threshold; test sites never choose them.
 
 Two data sources:
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -39,6 +41,7 @@ from tqdm import tqdm
 
 from .data import detector as gt_flow
 from .data import preprocessed
+from .data.augment import Augment, augment
 from .data.crops import random_crop
 from .data.sim import Dataset
 from .export import DETECTORS
@@ -146,8 +149,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (0: none)")
     p.add_argument("--crop", type=_crop_size, default=None, help="train on aligned random HxW crops")
     p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
+    p.add_argument("--augment-shared", type=float, default=0.0, help="chance per sample of objects pasted into both frames")
+    p.add_argument("--augment-appear", type=float, default=0.0, help="chance per sample of objects pasted into the live frame")
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
+    try:
+        augmentation = Augment(shared=args.augment_shared, appear=args.augment_appear)
+    except ValueError as err:
+        p.error(str(err))
+    augmenting = augmentation.shared > 0 or augmentation.appear > 0
 
     torch.set_num_threads(args.threads)
     rng = seed_everything(args.seed)
@@ -209,6 +219,7 @@ def main(argv: list[str] | None = None) -> None:
         "crop": list(args.crop) if args.crop else None,
         "lr": args.lr,
         "lr_schedule": args.lr_schedule,
+        "augment": asdict(augmentation) if augmenting else None,
     }
     step = 0
     ckpt = args.run / "last.pt"
@@ -222,7 +233,8 @@ def main(argv: list[str] | None = None) -> None:
     bar = tqdm(total=args.steps, initial=step, desc=cfg.arch, dynamic_ncols=True)
     while step < args.steps:
         batch = collate([train[rng.randrange(len(train))] for _ in range(args.batch)])
-        live, ref, att, mask = random_crop(batch, args.crop, rng) if args.crop else batch
+        batch = random_crop(batch, args.crop, rng) if args.crop else batch
+        live, ref, att, mask = augment(batch, augmentation, rng) if augmenting else batch
         for group in optimiser.param_groups:
             group["lr"] = scheduled_lr(args.lr, args.lr_schedule, step, args.steps)
         loss = change_loss(model.logits(live, ref, att), mask, change_weight, args.dice)

@@ -124,6 +124,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     run = tmp_path / "det"
     args = ["--warp", "pipeline", "--preprocessed", str(pre), "--polarity", "unexplained", "--domains", "flooring"]
     shipped_recipe = ["--change-weight", "auto", "--dice", "1", "--crop", "192x256", "--lr-schedule", "cosine"]
+    shipped_recipe += ["--augment-shared", "0.5", "--augment-appear", "0.25"]
     train_detector.main(args + shipped_recipe + ["--run", str(run), "--batch", "1", "--steps", "2", "--val-run", "live01"])
     metrics = json.loads((run / "metrics.json").read_text())
     val = metrics["val"]
@@ -135,6 +136,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")
     assert 0 < info["loss"]["change_fraction"] < 1 and info["loss"]["change_weight"] > 1
     assert info["crop"] == [192, 256] and info["lr_schedule"] == "cosine"
+    assert info["augment"] == {"shared": 0.5, "appear": 0.25, "max_shift": 2, "gain": 0.1, "photometric": True}
 
     # Several sites train one model; a held-out site validates it (all of its frames).
     held_out = tmp_path / "pre-held-out"
@@ -144,6 +146,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     train_detector.main(args[:2] + sites + args[4:] + ["--run", str(multi), "--batch", "1", "--steps", "1"])
     assert json.loads((multi / "metrics.json").read_text())["val"]["frames"] == 3
     info = torch.load(multi / "last.pt", weights_only=False)["extra"]
+    assert info["augment"] is None, "no augmentation unless asked for"
     assert info["val_run"] is None and info["val_data"] == str(tiny_dataset) and len(info["data"]) == 2
 
 

@@ -1,0 +1,79 @@
+"""Training augmentation: objects pasted into both frames are not changes, pasted into the live one they are."""
+
+import random
+
+import pytest
+import torch
+
+from changedet_training.data.augment import Augment, augment
+
+
+def _batch(n=4, H=64, W=96, grid=(8, 12)):
+    """Unchanged frame pairs (reference = live), each with one 8×8 changed "object" of its own colour."""
+    torch.manual_seed(0)
+    live = torch.rand(n, 3, H, W) * 0.5
+    mask = torch.zeros(n, H, W, dtype=torch.long)
+    for i in range(n):
+        y, x = 8 + 10 * i, 10 + 12 * i
+        live[i, :, y : y + 8, x : x + 8] = torch.tensor([0.9, 0.1 + 0.2 * i, 0.6]).view(3, 1, 1)
+        mask[i, y : y + 8, x : x + 8] = 1
+    return live, live.clone(), torch.zeros(n, 1, *grid), mask
+
+
+def _changed(after: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    return (after - before).abs().amax(1) > 1e-6
+
+
+def test_objects_pasted_exactly_into_both_frames_are_no_change():
+    live, ref, att, mask = _batch()
+    config = Augment(shared=1.0, appear=0.0, max_shift=0, gain=0.0, photometric=False)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(3))
+    pasted = _changed(new_live, live)
+    assert pasted.any()
+    assert torch.equal(new_live, new_ref), "the two frames stay identical"
+    assert not new_mask.bool()[pasted].any(), "where an object is in both frames nothing changed"
+    assert torch.equal(new_mask.bool() | pasted, mask.bool() | pasted), "the labels elsewhere are kept"
+    assert torch.equal(new_att, att)
+
+
+def test_a_misaligned_shared_paste_still_is_no_change():
+    live, ref, att, mask = _batch()
+    config = Augment(shared=1.0, appear=0.0, photometric=False)
+    new_live, new_ref, _, new_mask = augment((live, ref, att, mask), config, random.Random(5))
+    pasted = _changed(new_live, live) | _changed(new_ref, ref)
+    assert _changed(new_live, new_ref).any(), "the reference copy is moved or rescaled"
+    assert not new_mask.bool()[pasted].any()
+
+
+def test_objects_pasted_into_the_live_frame_only_are_changes_under_attention():
+    live, ref, att, mask = _batch()
+    config = Augment(shared=0.0, appear=1.0, photometric=False)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(7))
+    pasted = _changed(new_live, live)
+    assert pasted.any() and torch.equal(new_ref, ref)
+    assert new_mask.bool()[pasted].all(), "every pasted pixel is labelled changed"
+    assert torch.equal(new_mask.bool() & ~pasted, mask.bool() & ~pasted)
+    cells = torch.nn.functional.adaptive_max_pool2d(pasted[:, None].float(), att.shape[-2:]) > 0
+    assert new_att.bool()[cells].all() and not new_att.bool()[~cells].any()
+
+
+def test_colour_changes_alike_in_both_frames():
+    live, ref, att, mask = _batch()
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), Augment(shared=0.0, appear=0.0), random.Random(9))
+    assert torch.equal(new_live, new_ref) and not torch.equal(new_live, live)
+    assert torch.equal(new_mask, mask) and torch.equal(new_att, att)
+
+
+def test_augmentation_is_repeatable_and_leaves_its_input_alone():
+    batch = _batch()
+    copies = [t.clone() for t in batch]
+    a = augment(batch, Augment(), random.Random(11))
+    b = augment(batch, Augment(), random.Random(11))
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert all(torch.equal(x, y) for x, y in zip(batch, copies))
+
+
+@pytest.mark.parametrize("kwargs", [{"shared": 0.8, "appear": 0.5}, {"shared": -0.1}, {"max_shift": -1}, {"gain": 1.0}])
+def test_impossible_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        Augment(**kwargs)
