@@ -4,7 +4,7 @@ Why: trained on flooring, where nearly every small vivid object in view *is* a c
 "small vivid object ⇒ change". On the convenience store's shelves (hundreds of items from the same object
 generator, ``src/sim/domains/mod.rs::small_object``) and in the hallway it then marks changes everywhere,
 even when the live frame is the reference itself (docs/results.md, fifth session: 10–19 K changed pixels
-per identical store pair, 0 on flooring). Two augmentations, applied per sample after the crop:
+per identical store pair, 0 on flooring). Three augmentations, applied per sample after the crop:
 
 - **shared distractors** (``shared``): the changed objects of another sample of the batch (its live pixels
   under its change mask, moved by a random offset) are pasted into *both* frames, the reference copy moved
