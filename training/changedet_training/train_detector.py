@@ -149,8 +149,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (0: none)")
     p.add_argument("--crop", type=_crop_size, default=None, help="train on aligned random HxW crops")
     p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
-    p.add_argument("--augment-shared", type=float, default=0.0, help="chance per sample of objects pasted into both frames")
-    p.add_argument("--augment-appear", type=float, default=0.0, help="chance per sample of objects pasted into the live frame")
+    p.add_argument("--augment-shared", type=float, default=0.0, help="chance per sample of a paste into both frames")
+    p.add_argument("--augment-appear", type=float, default=0.0, help="chance per sample of a paste into the live frame")
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
     try:

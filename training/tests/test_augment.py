@@ -59,7 +59,8 @@ def test_objects_pasted_into_the_live_frame_only_are_changes_under_attention():
 
 def test_colour_changes_alike_in_both_frames():
     live, ref, att, mask = _batch()
-    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), Augment(shared=0.0, appear=0.0), random.Random(9))
+    config = Augment(shared=0.0, appear=0.0)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(9))
     assert torch.equal(new_live, new_ref) and not torch.equal(new_live, live)
     assert torch.equal(new_mask, mask) and torch.equal(new_att, att)
 

@@ -13,8 +13,8 @@ per identical store pair, 0 on flooring). Three augmentations, applied per sampl
 - **pasted changes** (``appear``): the same kind of pasted objects in the live frame only, labelled
   "changed", with the attention cells under them set to 1 (an object the reference cannot explain is what
   the attention marks). Positives then come from more than the five training sites' own changes.
-- **photometric** (``photometric``, on by default): one random per-channel gain (0.8–1.2) and channel order for both frames of a
-  sample, so colour alone says nothing about change.
+- **photometric** (``photometric``, on by default): one random per-channel gain (0.8–1.2) and channel order
+  for both frames of a sample, so colour alone says nothing about change.
 
 The draws use the training run's seeded ``random.Random``, so a resumed or repeated run sees the same
 batches.
