@@ -65,9 +65,10 @@ def augment(
     live, ref, att, mask = (t.clone() for t in batch)
     n, (H, W) = live.shape[0], live.shape[-2:]
     objects = mask.bool()
+    with_objects = [j for j in range(n) if objects[j].any()]
     for i in range(n):
         draw = rng.random()
-        donors = [j for j in range(n) if j != i and objects[j].any()]
+        donors = [j for j in with_objects if j != i]
         if draw < config.shared + config.appear and donors:
             j = rng.choice(donors)
             dy, dx = rng.randrange(-H // 2, H // 2), rng.randrange(-W // 2, W // 2)
