@@ -5,8 +5,9 @@ What the shipped detector uses on top (``losses.py``, ``data/crops.py`` and ``da
 ``--change-weight`` (``auto``: the background/change pixel ratio of the training set, at most
 ``AUTO_WEIGHT_CAP``), ``--dice``, ``--crop`` (aligned random crops, more steps per CPU-minute),
 ``--lr-schedule cosine`` (decay to 0 by the last step, computed from the step so a resumed run continues
-it) and ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
-frame only). Seeded; the run directory holds a resumable ``last.pt``, ``train.log`` and, at the end,
+it), ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
+frame only); ``--augment-deform`` / ``--augment-relight`` (the reference slightly misaligned, one frame
+relit) were tried and are not in the Makefile recipe (docs/results.md, seventh session). Seeded; the run directory holds a resumable ``last.pt``, ``train.log`` and, at the end,
 ``metrics.json``: pixel precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
 that maximises F1 there, scored both ways the service can score (probability × alignment certainty, and
 probability alone, for the pipeline source; see ``pixel_metrics``): the export records the better scoring
@@ -151,13 +152,20 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
     p.add_argument("--augment-shared", type=float, default=0.0, help="chance per sample of a paste into both frames")
     p.add_argument("--augment-appear", type=float, default=0.0, help="chance per sample of a paste into the live frame")
+    p.add_argument("--augment-deform", type=float, default=0.0, help="chance per sample of a deformed reference")
+    p.add_argument("--augment-relight", type=float, default=0.0, help="chance per sample of one frame relit")
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
     try:
-        augmentation = Augment(shared=args.augment_shared, appear=args.augment_appear)
+        augmentation = Augment(
+            shared=args.augment_shared,
+            appear=args.augment_appear,
+            deform=args.augment_deform,
+            relight=args.augment_relight,
+        )
     except ValueError as err:
         p.error(str(err))
-    augmenting = augmentation.shared > 0 or augmentation.appear > 0
+    augmenting = augmentation.active
 
     torch.set_num_threads(args.threads)
     rng = seed_everything(args.seed)

@@ -1,11 +1,12 @@
 """Training augmentation: objects pasted into both frames are not changes, pasted into the live one they are."""
 
+import math
 import random
 
 import pytest
 import torch
 
-from changedet_training.data.augment import Augment, augment
+from changedet_training.data.augment import Augment, augment, deformed, relit
 
 
 def _batch(n=4, H=64, W=96, grid=(8, 12)):
@@ -65,16 +66,67 @@ def test_colour_changes_alike_in_both_frames():
     assert torch.equal(new_mask, mask) and torch.equal(new_att, att)
 
 
+def test_a_deformed_reference_moves_by_at_most_max_deform_and_keeps_the_labels():
+    live, ref, att, mask = _batch()
+    ramp = torch.arange(96, dtype=torch.float32).view(1, 1, 96).expand(4, 3, 64, 96) / 96
+    config = Augment(shared=0.0, appear=0.0, photometric=False, deform=1.0, max_deform=3.0)
+    new_live, new_ref, new_att, new_mask = augment((live, ramp.clone(), att, mask), config, random.Random(13))
+    assert torch.equal(new_live, live) and torch.equal(new_mask, mask) and torch.equal(new_att, att)
+    inside = (slice(None), slice(None), slice(4, -4), slice(4, -4))
+    moved_px = (new_ref - ramp)[inside].abs() * 96
+    assert moved_px.max() <= 3.0 + 1e-3, "a ramp of one grey level per pixel shows the displacement"
+    assert moved_px.max() > 0.5, "the reference really moves"
+
+
+def test_a_zero_deformation_is_the_identity():
+    image = torch.rand(3, 16, 20)
+    assert torch.allclose(deformed(image, 0.0, random.Random(1)), image, atol=1e-5)
+
+
+def test_relighting_changes_one_frame_of_each_pair_and_keeps_black_and_labels():
+    live, ref, att, mask = _batch()
+    live[:, :, :4] = 0
+    ref = live.clone()
+    config = Augment(shared=0.0, appear=0.0, photometric=False, relight=1.0)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(17))
+    for i in range(live.shape[0]):
+        changed = [not torch.equal(new_live[i], live[i]), not torch.equal(new_ref[i], ref[i])]
+        assert sum(changed) == 1, "exactly one frame of the pair is relit"
+    assert (new_live[:, :, :4] == 0).all() and (new_ref[:, :, :4] == 0).all(), "no light where nothing is seen"
+    assert torch.equal(new_mask, mask) and torch.equal(new_att, att)
+
+
+def test_relighting_stays_within_its_bounds():
+    grey = torch.full((3, 32, 32), 0.5)
+    out = relit(grey, 0.15, random.Random(19))
+    low, high = 0.5 ** math.exp(0.2) * 0.85 * 0.85, 0.5 ** math.exp(-0.2) * 1.15 * 1.15
+    assert low - 1e-6 <= out.min() and out.max() <= high + 1e-6
+    assert not torch.allclose(out, grey)
+
+
 def test_augmentation_is_repeatable_and_leaves_its_input_alone():
     batch = _batch()
     copies = [t.clone() for t in batch]
-    a = augment(batch, Augment(), random.Random(11))
-    b = augment(batch, Augment(), random.Random(11))
+    every = Augment(deform=0.5, relight=0.5)
+    a = augment(batch, every, random.Random(11))
+    b = augment(batch, every, random.Random(11))
     assert all(torch.equal(x, y) for x, y in zip(a, b))
     assert all(torch.equal(x, y) for x, y in zip(batch, copies))
 
 
-@pytest.mark.parametrize("kwargs", [{"shared": 0.8, "appear": 0.5}, {"shared": -0.1}, {"max_shift": -1}, {"gain": 1.0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"shared": 0.8, "appear": 0.5},
+        {"shared": -0.1},
+        {"max_shift": -1},
+        {"gain": 1.0},
+        {"deform": 1.5},
+        {"relight": -0.1},
+        {"max_deform": -1.0},
+        {"relight_gain": 1.0},
+    ],
+)
 def test_impossible_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         Augment(**kwargs)

@@ -136,7 +136,17 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert info["polarity"] == "unexplained" and info["label"].startswith("pipeline:")
     assert 0 < info["loss"]["change_fraction"] < 1 and info["loss"]["change_weight"] > 1
     assert info["crop"] == [192, 256] and info["lr_schedule"] == "cosine"
-    assert info["augment"] == {"shared": 0.5, "appear": 0.25, "max_shift": 2, "gain": 0.1, "photometric": True}
+    assert info["augment"] == {
+        "shared": 0.5,
+        "appear": 0.25,
+        "max_shift": 2,
+        "gain": 0.1,
+        "photometric": True,
+        "deform": 0.0,
+        "max_deform": 4.0,
+        "relight": 0.0,
+        "relight_gain": 0.15,
+    }
 
     # Several sites train one model; a held-out site validates it (all of its frames).
     held_out = tmp_path / "pre-held-out"

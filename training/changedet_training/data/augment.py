@@ -4,7 +4,7 @@ Why: trained on flooring, where nearly every small vivid object in view *is* a c
 "small vivid object ⇒ change". On the convenience store's shelves (hundreds of items from the same object
 generator, ``src/sim/domains/mod.rs::small_object``) and in the hallway it then marks changes everywhere,
 even when the live frame is the reference itself (docs/results.md, fifth session: 10–19 K changed pixels
-per identical store pair, 0 on flooring). Three augmentations, applied per sample after the crop:
+per identical store pair, 0 on flooring). Augmentations, applied per sample after the crop:
 
 - **shared distractors** (``shared``): the changed objects of another sample of the batch (its live pixels
   under its change mask, moved by a random offset) are pasted into *both* frames, the reference copy moved
@@ -15,6 +15,19 @@ per identical store pair, 0 on flooring). Three augmentations, applied per sampl
   the attention marks). Positives then come from more than the five training sites' own changes.
 - **photometric** (``photometric``, on by default): one random per-channel gain (0.8–1.2) and channel order
   for both frames of a sample, so colour alone says nothing about change.
+- **deformed reference** (``deform``): the warped reference resampled through a smooth random displacement
+  field (a 5×5 grid of offsets of at most ``max_deform`` px, bilinearly interpolated). Stage 1 never aligns
+  exactly (median end-point error 2–9 px on the simulator's domains, docs/results.md): on textured scenes
+  (the store's shelves) the detector then reports the misaligned copies as changes. The labels stay: a
+  change is where the live frame shows what the reference does not, wherever the reference moves.
+- **relighting** (``relight``): one frame of the pair (either) gets its own lighting change: per-channel
+  gain (±``relight_gain``), a gamma of exp(±0.2) and a linear brightness ramp across the frame of up to
+  ±15 %. Runs differ in illumination (``src/sim/runs.rs::sample_lighting``: tint, sun direction, lamps,
+  exposure), and five training sites show the detector only some fifteen such pairs; labels stay.
+
+The last two are off by default and not in the Makefile's recipe: trained with them, the flooring model
+scored better on the flooring test site and worse on the three unseen domains (docs/results.md, seventh
+session); they stay as options so that experiment can be repeated.
 
 The draws use the training run's seeded ``random.Random``, so a resumed or repeated run sees the same
 batches.
@@ -23,6 +36,7 @@ batches.
 from __future__ import annotations
 
 import itertools
+import math
 import random
 from dataclasses import dataclass
 
@@ -30,6 +44,9 @@ import torch
 from torch.nn import functional as F
 
 CHANNEL_ORDERS = list(itertools.permutations(range(3)))
+# Control points per axis of a reference deformation, and the largest brightness ramp of a relighting.
+DEFORM_GRID = 5
+RAMP = 0.15
 
 
 @dataclass(frozen=True)
@@ -41,12 +58,27 @@ class Augment:
     max_shift: int = 2
     gain: float = 0.1
     photometric: bool = True
+    deform: float = 0.0
+    max_deform: float = 4.0
+    relight: float = 0.0
+    relight_gain: float = 0.15
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.shared <= 1.0 and 0.0 <= self.appear <= 1.0 and self.shared + self.appear <= 1.0):
             raise ValueError(f"shared ({self.shared}) and appear ({self.appear}) must be probabilities summing to ≤ 1")
         if self.max_shift < 0 or not 0.0 <= self.gain < 1.0:
             raise ValueError(f"max_shift must be ≥ 0 and gain in [0, 1), got {self.max_shift} and {self.gain}")
+        if not (0.0 <= self.deform <= 1.0 and 0.0 <= self.relight <= 1.0):
+            raise ValueError(f"deform ({self.deform}) and relight ({self.relight}) must be probabilities")
+        if self.max_deform < 0 or not 0.0 <= self.relight_gain < 1.0:
+            raise ValueError(
+                f"max_deform must be ≥ 0 and relight_gain in [0, 1), got {self.max_deform} and {self.relight_gain}"
+            )
+
+    @property
+    def active(self) -> bool:
+        """Whether anything beyond the shared photometric change happens (what a run records)."""
+        return self.shared > 0 or self.appear > 0 or self.deform > 0 or self.relight > 0
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -56,6 +88,30 @@ def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
 def _cells(pixels: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     """[H,W] bool → [h,w] bool: the attention cells that hold any of ``pixels``."""
     return F.adaptive_max_pool2d(pixels[None, None].float(), grid)[0, 0] > 0
+
+
+def deformed(image: torch.Tensor, max_px: float, rng: random.Random) -> torch.Tensor:
+    """[3,H,W] resampled at x + d(x), d a smooth random field with |d| ≤ ``max_px`` per axis (zeros outside)."""
+    H, W = image.shape[-2:]
+    control = torch.tensor([rng.uniform(-max_px, max_px) for _ in range(2 * DEFORM_GRID * DEFORM_GRID)])
+    field = F.interpolate(control.view(1, 2, DEFORM_GRID, DEFORM_GRID), size=(H, W), mode="bilinear", align_corners=True)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    # grid_sample's normalised coordinates (align_corners=False): pixel centre c ↦ (2c + 1) / size − 1.
+    gx = (2 * (xs + field[0, 0]) + 1) / W - 1
+    gy = (2 * (ys + field[0, 1]) + 1) / H - 1
+    grid = torch.stack([gx, gy], -1)[None]
+    return F.grid_sample(image[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+
+
+def relit(image: torch.Tensor, max_gain: float, rng: random.Random) -> torch.Tensor:
+    """[3,H,W] in [0,1] under another light: per-channel gain, gamma and a linear ramp (black stays black)."""
+    H, W = image.shape[-2:]
+    gains = torch.tensor([1.0 + rng.uniform(-max_gain, max_gain) for _ in range(3)]).view(3, 1, 1)
+    gamma = math.exp(rng.uniform(-0.2, 0.2))
+    angle, slope = rng.uniform(0.0, 2 * math.pi), rng.uniform(-RAMP, RAMP)
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
+    ramp = 1.0 + slope * (xs * math.cos(angle) + ys * math.sin(angle)).clamp(-1, 1)
+    return (image.clamp(0, 1) ** gamma * gains * ramp).clamp(0, 1)
 
 
 def augment(
@@ -83,10 +139,14 @@ def augment(
             else:
                 mask[i][where] = 1
                 att[i, 0][_cells(where, att.shape[-2:])] = 1.0
-        if not config.photometric:
-            continue
-        order = list(rng.choice(CHANNEL_ORDERS))
-        gains = torch.tensor([rng.uniform(0.8, 1.2) for _ in range(3)]).view(3, 1, 1)
-        live[i] = (live[i][order] * gains).clamp(0, 1)
-        ref[i] = (ref[i][order] * gains).clamp(0, 1)
+        if config.deform > 0 and rng.random() < config.deform:
+            ref[i] = deformed(ref[i], config.max_deform, rng)
+        if config.photometric:
+            order = list(rng.choice(CHANNEL_ORDERS))
+            gains = torch.tensor([rng.uniform(0.8, 1.2) for _ in range(3)]).view(3, 1, 1)
+            live[i] = (live[i][order] * gains).clamp(0, 1)
+            ref[i] = (ref[i][order] * gains).clamp(0, 1)
+        if config.relight > 0 and rng.random() < config.relight:
+            frame = live if rng.random() < 0.5 else ref
+            frame[i] = relit(frame[i], config.relight_gain, rng)
     return live, ref, att, mask
