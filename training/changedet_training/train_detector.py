@@ -7,8 +7,9 @@ What the shipped detector uses on top (``losses.py``, ``data/crops.py`` and ``da
 ``--lr-schedule cosine`` (decay to 0 by the last step, computed from the step so a resumed run continues
 it), ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
 frame only); ``--augment-deform`` / ``--augment-relight`` (the reference slightly misaligned, one frame
-relit) were tried and are not in the Makefile recipe (docs/results.md, seventh session). Seeded; the run directory holds a resumable ``last.pt``, ``train.log`` and, at the end,
-``metrics.json``: pixel precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
+relit) were tried and are not in the Makefile recipe (docs/results.md, seventh session). Seeded; the run
+directory holds a resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel
+precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
 that maximises F1 there, scored both ways the service can score (probability × alignment certainty, and
 probability alone, for the pipeline source; see ``pixel_metrics``): the export records the better scoring
 as ``changedet.uncertainty_product`` and each scoring's threshold; test sites never choose them.

@@ -158,6 +158,11 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     info = torch.load(multi / "last.pt", weights_only=False)["extra"]
     assert info["augment"] is None, "no augmentation unless asked for"
     assert info["val_run"] is None and info["val_data"] == str(tiny_dataset) and len(info["data"]) == 2
+    relit_run = tmp_path / "det-relit"
+    extra = ["--augment-deform", "0.25", "--augment-relight", "0.5"]
+    train_detector.main(args + extra + ["--run", str(relit_run), "--batch", "1", "--steps", "1", "--val-run", "live01"])
+    info = torch.load(relit_run / "last.pt", weights_only=False)["extra"]
+    assert info["augment"]["deform"] == 0.25 and info["augment"]["relight"] == 0.5, "the tried options reach the run"
 
 
 def test_validation_chooses_the_scoring_as_well_as_the_threshold():
