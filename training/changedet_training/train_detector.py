@@ -166,7 +166,6 @@ def main(argv: list[str] | None = None) -> None:
         )
     except ValueError as err:
         p.error(str(err))
-    augmenting = augmentation.active
 
     torch.set_num_threads(args.threads)
     rng = seed_everything(args.seed)
@@ -228,7 +227,7 @@ def main(argv: list[str] | None = None) -> None:
         "crop": list(args.crop) if args.crop else None,
         "lr": args.lr,
         "lr_schedule": args.lr_schedule,
-        "augment": asdict(augmentation) if augmenting else None,
+        "augment": asdict(augmentation) if augmentation.active else None,
     }
     step = 0
     ckpt = args.run / "last.pt"
@@ -243,7 +242,7 @@ def main(argv: list[str] | None = None) -> None:
     while step < args.steps:
         batch = collate([train[rng.randrange(len(train))] for _ in range(args.batch)])
         batch = random_crop(batch, args.crop, rng) if args.crop else batch
-        live, ref, att, mask = augment(batch, augmentation, rng) if augmenting else batch
+        live, ref, att, mask = augment(batch, augmentation, rng) if augmentation.active else batch
         for group in optimiser.param_groups:
             group["lr"] = scheduled_lr(args.lr, args.lr_schedule, step, args.steps)
         loss = change_loss(model.logits(live, ref, att), mask, change_weight, args.dice)

@@ -90,6 +90,11 @@ def _cells(pixels: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     return F.adaptive_max_pool2d(pixels[None, None].float(), grid)[0, 0] > 0
 
 
+def _channel_gains(spread: float, rng: random.Random) -> torch.Tensor:
+    """[3,1,1]: one gain per colour channel, uniform in [1 − ``spread``, 1 + ``spread``]."""
+    return torch.tensor([rng.uniform(1.0 - spread, 1.0 + spread) for _ in range(3)]).view(3, 1, 1)
+
+
 def deformed(image: torch.Tensor, max_px: float, rng: random.Random) -> torch.Tensor:
     """[3,H,W] resampled at x + d(x), d a smooth random field with |d| ≤ ``max_px`` per axis (zeros outside)."""
     H, W = image.shape[-2:]
@@ -106,7 +111,7 @@ def deformed(image: torch.Tensor, max_px: float, rng: random.Random) -> torch.Te
 def relit(image: torch.Tensor, max_gain: float, rng: random.Random) -> torch.Tensor:
     """[3,H,W] in [0,1] under another light: per-channel gain, gamma and a linear ramp (black stays black)."""
     H, W = image.shape[-2:]
-    gains = torch.tensor([1.0 + rng.uniform(-max_gain, max_gain) for _ in range(3)]).view(3, 1, 1)
+    gains = _channel_gains(max_gain, rng)
     gamma = math.exp(rng.uniform(-0.2, 0.2))
     angle, slope = rng.uniform(0.0, 2 * math.pi), rng.uniform(-RAMP, RAMP)
     ys, xs = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
@@ -143,7 +148,7 @@ def augment(
             ref[i] = deformed(ref[i], config.max_deform, rng)
         if config.photometric:
             order = list(rng.choice(CHANNEL_ORDERS))
-            gains = torch.tensor([rng.uniform(0.8, 1.2) for _ in range(3)]).view(3, 1, 1)
+            gains = _channel_gains(0.2, rng)
             live[i] = (live[i][order] * gains).clamp(0, 1)
             ref[i] = (ref[i][order] * gains).clamp(0, 1)
         if config.relight > 0 and rng.random() < config.relight:
