@@ -18,7 +18,7 @@ use std::time::Instant;
 use crate::domain::{StageSwitches, StageTiming};
 use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
-use crate::vision::flow::DisParams;
+use crate::vision::flow::{DisParams, dense_flow};
 use crate::vision::regions::{Region, regions};
 use crate::vision::resize::{resize_bilinear, resize_nearest};
 use crate::vision::uncertainty::{UncertaintyParams, align};
@@ -46,8 +46,10 @@ pub struct Prepared {
     pub live: RgbImage,
     /// Reference warped onto the live view (black where it has no correspondence), working size.
     pub warped: RgbImage,
-    /// Alignment uncertainty in `[0, 1]`, working size (zeros without warping).
-    pub uncertainty: GrayImage,
+    /// Alignment uncertainty in `[0, 1]`, working size; only computed when the settings ask for the
+    /// certainty product and the reference is warped (`None` otherwise: DIS then runs one direction only,
+    /// since the backward flow serves nothing but the uncertainty).
+    pub uncertainty: Option<GrayImage>,
     /// Attention over the descriptor grid, in the requested polarity.
     pub attention: Mask,
     /// Live descriptors.
@@ -126,12 +128,18 @@ pub fn prepare(
     let polarity = if attending { settings.polarity } else { Polarity::None };
     let attention = combine(&live_grid, &matches, polarity);
     let (warped, uncertainty) = if settings.stages.warp {
+        let wanted = settings.stages.uncertainty;
         let (flow, uncertainty) = timings.time("alignment", || match aligner {
-            Some(model) => model.align(&live, &reference),
+            Some(model) => model.align(&live, &reference).map(|(flow, u)| (flow, wanted.then_some(u))),
             None => {
                 let (dis, params) = (DisParams::default(), UncertaintyParams::default());
-                let alignment = align(&live.to_gray(), &reference.to_gray(), prior.as_ref(), &dis, &params);
-                alignment.map(|a| (a.flow, a.uncertainty)).map_err(|e| e.to_string())
+                let (live, reference) = (live.to_gray(), reference.to_gray());
+                if wanted {
+                    let alignment = align(&live, &reference, prior.as_ref(), &dis, &params);
+                    alignment.map(|a| (a.flow, Some(a.uncertainty))).map_err(|e| e.to_string())
+                } else {
+                    Ok((dense_flow(&live, &reference, prior.as_ref(), &dis), None))
+                }
             }
         })?;
         let warped = timings.time("warp", || warp(&reference, &flow)).map_err(|e| e.to_string())?;
@@ -139,16 +147,17 @@ pub fn prepare(
             RgbImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { warped.image.get(x, y) } else { [0.0; 3] });
         // A correspondence that leaves the reference is never reliable, whatever the aligner says (DIS
         // already says so; a learned aligner need not).
-        let uncertainty =
-            GrayImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { uncertainty.get(x, y) } else { 1.0 });
+        let uncertainty = uncertainty
+            .map(|u| GrayImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { u.get(x, y) } else { 1.0 }));
         (image, uncertainty)
     } else {
-        (reference, GrayImage::new(w, h, 0.0))
+        (reference, None)
     };
     Ok(Prepared { live, warped, uncertainty, attention, live_grid, matches })
 }
 
-/// Stages 3 and 4: the change detector and post-processing, at the live frame's `size`.
+/// Stages 3 and 4: the change detector and post-processing, at the live frame's `size`. The probability is
+/// multiplied by the alignment certainty wherever `prepare` computed the uncertainty.
 pub fn detect(
     detector: &ChangeDetector,
     prepared: &Prepared,
@@ -162,10 +171,9 @@ pub fn detect(
     let prob = timings.time("detector", || detector.predict(&prepared.live, &prepared.warped, &attention))?;
     timings.time("postprocess", || {
         let prob = resize_bilinear(&prob, w, h);
-        let confidence = if settings.stages.uncertainty {
-            GrayImage::from_fn_par(w, h, |x, y| prob.get(x, y) * (1.0 - prepared.uncertainty.get(x, y)))
-        } else {
-            prob
+        let confidence = match &prepared.uncertainty {
+            Some(u) => GrayImage::from_fn_par(w, h, |x, y| prob.get(x, y) * (1.0 - u.get(x, y))),
+            None => prob,
         };
         let confidence = resize_bilinear(&confidence, size.0, size.1);
         let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
@@ -202,15 +210,52 @@ mod tests {
         let prepared =
             prepare(descriptor, models.aligner.as_ref(), &frame, &frame, &[], &settings, &mut timings).unwrap();
         assert!(timings.0.iter().any(|t| t.stage == "alignment"));
+        let uncertainty = prepared.uncertainty.as_ref().expect("the settings ask for the certainty product");
         for (x, y) in [(100, 100), (300, 200), (631, 479)] {
             let (got, want) = (prepared.warped.get(x, y), frame.get(x + 8, y - 4));
             assert!(got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-4), "{got:?} vs {want:?} at {x},{y}");
-            assert_eq!(prepared.uncertainty.get(x, y), 0.0, "at {x},{y}");
+            assert_eq!(uncertainty.get(x, y), 0.0, "at {x},{y}");
         }
         // The correspondence leaves the reference: no reference content there, and no certainty.
         for (x, y) in [(632, 100), (100, 3)] {
             assert_eq!(prepared.warped.get(x, y), [0.0; 3], "at {x},{y}");
-            assert_eq!(prepared.uncertainty.get(x, y), 1.0, "at {x},{y}");
+            assert_eq!(uncertainty.get(x, y), 1.0, "at {x},{y}");
         }
+    }
+
+    /// Without the certainty product DIS runs forward only: the same warp as with it, and no uncertainty;
+    /// without warping there is none either.
+    #[test]
+    fn the_uncertainty_is_computed_only_for_the_certainty_product() {
+        let config = InferenceConfig { detector_model: String::new(), ..inference_config() };
+        let models = Models::load(&config).unwrap();
+        let descriptor = models.descriptor.as_ref().unwrap();
+        // Random grey blocks of 6 px: texture everywhere, no repetition.
+        let block = |x: usize, y: usize| ((x / 6).wrapping_mul(73_856_093) ^ (y / 6).wrapping_mul(19_349_663)) % 97;
+        let frame = |dx: usize| RgbImage::from_fn(640, 480, |x, y| [block(x + dx, y) as f32 / 96.0; 3]);
+        let (live, reference) = (frame(0), frame(3));
+        let run = |warp: bool, uncertainty: bool| {
+            let settings = Settings {
+                stages: StageSwitches { warp, attention: false, uncertainty },
+                polarity: Polarity::None,
+                threshold: 0.5,
+                min_region_area: 1,
+                matched: 0,
+            };
+            prepare(descriptor, None, &live, &reference, &[], &settings, &mut Timings::default()).unwrap()
+        };
+        let (with, without) = (run(true, true), run(true, false));
+        assert!(with.uncertainty.is_some());
+        assert!(without.uncertainty.is_none());
+        assert_eq!(with.warped, without.warped);
+        // The warp really moved the reference: it matches the live frame, not the reference itself.
+        let error = |a: &RgbImage| (100..540).map(|x| (a.get(x, 240)[0] - live.get(x, 240)[0]).abs()).sum::<f32>();
+        assert!(
+            error(&without.warped) < 0.1 * error(&reference),
+            "{} vs {}",
+            error(&without.warped),
+            error(&reference)
+        );
+        assert!(run(false, true).uncertainty.is_none());
     }
 }

@@ -148,7 +148,8 @@ fn write_outputs(dir: &Path, prepared: &Prepared) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (w, h) = (prepared.warped.width(), prepared.warped.height());
     crate::sim::dataset::write_rgb(&dir.join("warped.png"), w as u32, h as u32, prepared.warped.to_rgb8())?;
-    write_gray(&dir.join("uncertainty.png"), w, h, prepared.uncertainty.to_unit8())?;
+    let uncertainty = prepared.uncertainty.as_ref().context("preprocess runs stage 1 with its uncertainty")?;
+    write_gray(&dir.join("uncertainty.png"), w, h, uncertainty.to_unit8())?;
     write_mask(&dir.join("attention_inliers.png"), &prepared.attention_with(Polarity::Inliers))?;
     write_mask(&dir.join("attention_unexplained.png"), &prepared.attention_with(Polarity::Unexplained))
 }
