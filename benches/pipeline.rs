@@ -5,8 +5,9 @@
 //! does not depend on what changed) and 21 reference
 //! frames at 5 cm spacing around it form the reference sequence (T = 10). Each stage is timed alone, with
 //! the inputs the previous stages produce, using the shipped models and both cores:
-//! flow (both directions, with the descriptor homography prior) and uncertainty, warp, live descriptors,
-//! MNN + RANSAC over the 21 references, the change detector, post-processing.
+//! flow (both directions, with the descriptor homography prior) and uncertainty, the forward flow alone
+//! (all a detection needs unless it asks for the certainty product), warp, live descriptors, MNN alone
+//! and MNN + RANSAC over the 21 references, the change detector, post-processing.
 
 use changedet::config::Config;
 use changedet::domain::StageSwitches;
@@ -18,12 +19,14 @@ use changedet::sim::render::{Lighting, render};
 use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
-use changedet::vision::flow::DisParams;
+use changedet::vision::flow::{DisParams, dense_flow};
+use changedet::vision::mnn::mutual_nearest_neighbours;
 use changedet::vision::regions::regions;
 use changedet::vision::uncertainty::{UncertaintyParams, align};
 use changedet::vision::warp::warp;
 use changedet::vision::{GrayImage, RgbImage};
 use criterion::{Criterion, criterion_group, criterion_main};
+use rayon::prelude::*;
 
 fn frame(pose: Pose2, site: &Site) -> RgbImage {
     let cam = Preset::Paper.config().camera();
@@ -55,7 +58,7 @@ fn bench(c: &mut Criterion) {
         min_region_area: 16,
         matched: 10,
     };
-    let prior = match_sequence(&live_grid, &grids[10..11], &params)[0].as_ref().and_then(|m| m.homography);
+    let prior = match_sequence(&live_grid, &grids[10..11], 0, &params)[0].as_ref().and_then(|m| m.homography);
     let (live_gray, ref_gray) = (live.to_gray(), references[10].to_gray());
     let alignment =
         align(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default(), &UncertaintyParams::default()).unwrap();
@@ -67,11 +70,17 @@ fn bench(c: &mut Criterion) {
     group.bench_function("flow_both_directions_and_uncertainty", |b| {
         b.iter(|| align(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default(), &UncertaintyParams::default()))
     });
+    group.bench_function("flow_forward_only", |b| {
+        b.iter(|| dense_flow(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default()))
+    });
     group.bench_function("warp", |b| b.iter(|| warp(&references[10], &alignment.flow)));
     group.bench_function("live_descriptors", |b| b.iter(|| descriptor.describe(&live).unwrap()));
+    group.bench_function("mnn_21_references", |b| {
+        b.iter(|| grids.par_iter().map(|g| mutual_nearest_neighbours(&live_grid, g).len()).sum::<usize>())
+    });
     group.bench_function("mnn_ransac_21_references", |b| {
         b.iter(|| {
-            let found: Vec<_> = match_sequence(&live_grid, &grids, &params).into_iter().flatten().collect();
+            let found: Vec<_> = match_sequence(&live_grid, &grids, 10, &params).into_iter().flatten().collect();
             combine(&live_grid, &found, Polarity::Unexplained)
         })
     });

@@ -114,7 +114,7 @@ pub fn prepare(
     let attending = settings.stages.attention && settings.polarity != Polarity::None;
     let (matches, prior) = timings.time("attention", || {
         if attending {
-            let found = match_sequence(&live_grid, sequence, &params);
+            let found = match_sequence(&live_grid, sequence, settings.matched, &params);
             let prior = found.get(settings.matched).and_then(|m| m.as_ref()).and_then(|m| m.homography);
             (found.into_iter().flatten().collect::<Vec<ReferenceMatch>>(), prior)
         } else {

@@ -10,14 +10,17 @@
 //! [`Polarity::Unexplained`] the prose (attend where no reference explains the
 //! live patch).
 //!
-//! The all-pairs similarities are one matrix product per reference (nalgebra's
-//! blocked GEMM), and references are matched in parallel.
+//! The matched reference (the one stage 1 aligns) is matched against every live
+//! cell ([`super::mnn`]); its homography then says where each live cell should
+//! appear in the other references of the sequence, which are only searched in a
+//! window around that position ([`AttentionParams::search_radius_cells`]), in
+//! parallel. Without that homography every reference is searched in full.
 
-use nalgebra::{DMatrix, DMatrixView};
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
 use super::image::Mask;
+use super::mnn::{mutual_nearest_neighbours, windowed_mutual_nearest_neighbours};
 use super::ransac::{
     Correspondence, Homography, RansacConfig, RansacResult, estimate_fundamental, estimate_homography,
 };
@@ -60,6 +63,9 @@ pub enum Verification {
     Fundamental,
 }
 
+/// Default of [`AttentionParams::search_radius_cells`], chosen on the simulator (docs/results.md).
+pub const SEARCH_RADIUS_CELLS: usize = 6;
+
 /// Settings of stage 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttentionParams {
@@ -67,13 +73,16 @@ pub struct AttentionParams {
     pub verification: Verification,
     /// RANSAC settings; the threshold is in pixels of the described image.
     pub ransac: RansacConfig,
+    /// Radius (cells) of the window in which the other references of the sequence are searched, around
+    /// the position the matched reference's homography predicts; `None` searches every pair.
+    pub search_radius_cells: Option<usize>,
 }
 
 impl Default for AttentionParams {
     fn default() -> Self {
         // A cell centre is only known to ±stride/2, so the threshold is about one stride (16 px).
         let ransac = RansacConfig { inlier_threshold_px: 16.0, max_iterations: 1000, ..RansacConfig::default() };
-        Self { verification: Verification::Homography, ransac }
+        Self { verification: Verification::Homography, ransac, search_radius_cells: Some(SEARCH_RADIUS_CELLS) }
     }
 }
 
@@ -95,46 +104,18 @@ impl ReferenceMatch {
     }
 }
 
-/// Mutual nearest neighbours between two grids of the same layout, `(a cell, b cell)` in `a` order.
-pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<(usize, usize)> {
-    let (n, m, d) = (a.len(), b.len(), a.dim());
-    if n == 0 || m == 0 {
-        return Vec::new();
-    }
-    // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous. Aᵀ is a
-    // strided view, so the product goes to nalgebra's blocked GEMM (matrixmultiply): MNN + RANSAC over 21
-    // references took 98–100 ms instead of 654–675 ms with `tr_mul`'s dot product per entry
-    // (benches/README.md).
-    let at = DMatrixView::from_slice_with_strides(a.as_slice(), n, d, d, 1);
-    let bm = DMatrix::from_column_slice(d, m, b.as_slice());
-    let sim = at * bm;
-    let mut best_in_b = vec![(0usize, f32::NEG_INFINITY); n];
-    let mut best_in_a = vec![0usize; m];
-    for (j, column) in sim.as_slice().chunks_exact(n).enumerate() {
-        best_in_a[j] = argmax(column.iter().copied());
-        for (best, &v) in best_in_b.iter_mut().zip(column) {
-            if v > best.1 {
-                *best = (j, v);
-            }
-        }
-    }
-    best_in_b.iter().enumerate().filter(|&(i, &(j, _))| best_in_a[j] == i).map(|(i, &(j, _))| (i, j)).collect()
-}
-
-/// Index of the largest value (the first one on ties).
-fn argmax(values: impl Iterator<Item = f32>) -> usize {
-    let mut best = (0, f32::NEG_INFINITY);
-    for (i, v) in values.enumerate() {
-        if v > best.1 {
-            best = (i, v);
-        }
-    }
-    best.0
-}
-
-/// Matches one reference grid against the live grid and verifies the matches geometrically.
+/// Matches one reference grid against the live grid (every pair) and verifies the matches geometrically.
 pub fn match_reference(live: &DescriptorGrid, reference: &DescriptorGrid, params: &AttentionParams) -> ReferenceMatch {
-    let matches = mutual_nearest_neighbours(live, reference);
+    verify(live, reference, mutual_nearest_neighbours(live, reference), params)
+}
+
+/// RANSAC over matched cell centres, and the live cells that are inliers.
+fn verify(
+    live: &DescriptorGrid,
+    reference: &DescriptorGrid,
+    matches: Vec<(usize, usize)>,
+    params: &AttentionParams,
+) -> ReferenceMatch {
     let correspondences: Vec<Correspondence> =
         matches.iter().map(|&(l, r)| Correspondence { from: live.centre(l), to: reference.centre(r) }).collect();
     let mut inliers = vec![false; live.len()];
@@ -180,14 +161,39 @@ pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Pola
     mask
 }
 
-/// Matches every reference of the sequence (in parallel), in order; `None` for a grid whose layout differs
-/// from the live one (descriptors of another model), which then takes no part.
+/// Matches every reference of the sequence, in order; `None` for a grid whose layout differs from the
+/// live one (descriptors of another model), which then takes no part. `matched` is the position of the
+/// reference stage 1 aligns: it is searched in full, and its homography sets the windows of the others
+/// (see the module docs).
 pub fn match_sequence(
     live: &DescriptorGrid,
     references: &[DescriptorGrid],
+    matched: usize,
     params: &AttentionParams,
 ) -> Vec<Option<ReferenceMatch>> {
-    references.par_iter().map(|r| r.same_layout(live).then(|| match_reference(live, r, params))).collect()
+    let usable = |r: &DescriptorGrid| r.same_layout(live);
+    let mut anchor = references.get(matched).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
+    let window = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
+        let expected: Vec<Option<[f64; 2]>> =
+            (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
+        (expected, radius)
+    });
+    let mut found: Vec<Option<ReferenceMatch>> = references
+        .par_iter()
+        .enumerate()
+        .map(|(k, r)| {
+            (k != matched && usable(r)).then(|| match &window {
+                Some((expected, radius)) => {
+                    verify(live, r, windowed_mutual_nearest_neighbours(live, r, expected, *radius), params)
+                }
+                None => match_reference(live, r, params),
+            })
+        })
+        .collect();
+    if let Some(slot) = found.get_mut(matched) {
+        *slot = anchor.take();
+    }
+    found
 }
 
 #[cfg(test)]
@@ -241,11 +247,39 @@ mod tests {
         // A reference that shares nothing with the live frame gives no consensus.
         let other = grid(rows, cols, |_, _| rows * cols + 1);
         let found: Vec<ReferenceMatch> =
-            match_sequence(&live, &[same, other], &AttentionParams::default()).into_iter().flatten().collect();
+            match_sequence(&live, &[same, other], 0, &AttentionParams::default()).into_iter().flatten().collect();
         assert_eq!(found.len(), 2);
         assert_eq!(found[0].inlier_count(), rows * cols);
         assert_eq!(found[1].inlier_count(), 0);
         assert!(combine(&live, &found, Polarity::Inliers).data().iter().all(|&b| !b));
         assert!(combine(&live, &found[..1], Polarity::Inliers).data().iter().all(|&b| b));
+    }
+
+    #[test]
+    fn the_other_references_are_searched_near_where_the_matched_one_puts_the_live_cells() {
+        let (rows, cols) = (12, 16);
+        let fresh = rows * cols + 1;
+        let live = grid(rows, cols, |r, c| r * cols + c);
+        // Live cell (r, c) shows up at (r, c + shift) of a reference.
+        let shifted = |shift: isize| {
+            grid(rows, cols, move |r, c| {
+                let source = c as isize - shift;
+                if (0..cols as isize).contains(&source) { r * cols + source as usize } else { fresh }
+            })
+        };
+        // The matched reference (position 1) and another frame agree; the third is 8 cells off what the
+        // matched one predicts, beyond the 6-cell window.
+        let sequence = [shifted(2), shifted(2), shifted(-6)];
+        let windowed: Vec<ReferenceMatch> =
+            match_sequence(&live, &sequence, 1, &AttentionParams::default()).into_iter().flatten().collect();
+        let full_params = AttentionParams { search_radius_cells: None, ..AttentionParams::default() };
+        let full: Vec<ReferenceMatch> =
+            match_sequence(&live, &sequence, 1, &full_params).into_iter().flatten().collect();
+        assert_eq!(windowed[1], full[1], "the matched reference is searched in full either way");
+        assert_eq!(windowed[0].inlier_count(), rows * (cols - 2));
+        assert_eq!(windowed[0].inliers, full[0].inliers);
+        assert_eq!(full[2].inlier_count(), rows * (cols - 6));
+        assert!(windowed[2].matches.iter().all(|&(l, r)| r % cols + 6 != l % cols), "{:?}", windowed[2].matches);
+        assert!(windowed[2].inlier_count() < rows * (cols - 6) / 2, "{}", windowed[2].inlier_count());
     }
 }

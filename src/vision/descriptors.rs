@@ -101,6 +101,13 @@ impl DescriptorGrid {
         [(col * self.stride) as f64 + half, (row * self.stride) as f64 + half]
     }
 
+    /// The inverse of [`DescriptorGrid::centre`]: where pixel `p` lies in grid coordinates (`[column, row]`,
+    /// cell centres at integers).
+    pub fn grid_position(&self, p: [f64; 2]) -> [f64; 2] {
+        let (stride, half) = (self.stride as f64, self.stride as f64 / 2.0);
+        [(p[0] - half) / stride, (p[1] - half) / stride]
+    }
+
     /// Whether two grids can be matched against each other.
     pub fn same_layout(&self, other: &Self) -> bool {
         (self.rows, self.cols, self.dim, self.stride) == (other.rows, other.cols, other.dim, other.stride)
@@ -145,6 +152,7 @@ mod tests {
         let grid = DescriptorGrid::from_channel_major(1, 3, 2, 16, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]).unwrap();
         assert_eq!(grid.cell(1), &[2.0, 5.0]);
         assert_eq!(grid.centre(2), [40.0, 8.0]);
+        assert_eq!(grid.grid_position([40.0, 8.0]), [2.0, 0.0]);
         let back = DescriptorGrid::decode(&grid.encode()).unwrap();
         assert_eq!(back, grid);
         let mut truncated = grid.encode();

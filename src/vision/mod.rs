@@ -15,6 +15,7 @@ mod error;
 pub mod filter;
 pub mod flow;
 pub mod image;
+pub mod mnn;
 pub mod pyramid;
 pub mod ransac;
 pub mod regions;
