@@ -10,6 +10,7 @@
 //! (≤ 2⁻¹¹ relative) does not change which neighbour is nearest in practice.
 
 use half::f16;
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
 use super::VisionError;
 
@@ -137,7 +138,10 @@ impl DescriptorGrid {
         if values.len() != rows.checked_mul(cols)?.checked_mul(dim)?.checked_mul(2)? {
             return None;
         }
-        let data = values.chunks_exact(2).map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32()).collect();
+        // Slice conversion: vectorised where the CPU converts halves (F16C), 21 grids per detection.
+        let bits: Vec<u16> = values.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+        let mut data = vec![0.0f32; bits.len()];
+        bits.reinterpret_cast::<f16>().convert_to_f32_slice(&mut data);
         Self::new(rows, cols, dim, stride, data).ok()
     }
 }
@@ -159,5 +163,15 @@ mod tests {
         truncated.pop();
         assert!(DescriptorGrid::decode(&truncated).is_none());
         assert!(DescriptorGrid::decode(b"nope").is_none());
+    }
+
+    #[test]
+    fn decoding_rounds_each_value_to_the_nearest_half() {
+        let data: Vec<f32> = (0..3 * 5 * 16).map(|i| ((i as f32) * 0.618_034).sin() * 0.3).collect();
+        let grid = DescriptorGrid::new(3, 5, 16, 16, data.clone()).unwrap();
+        let back = DescriptorGrid::decode(&grid.encode()).unwrap();
+        for (got, want) in back.as_slice().iter().zip(&data) {
+            assert_eq!(*got, f16::from_f32(*want).to_f32());
+        }
     }
 }
