@@ -52,7 +52,8 @@ fn bench(c: &mut Criterion) {
     let live_grid = descriptor.describe(&live).unwrap();
     let params = AttentionParams::default();
     let settings = Settings {
-        stages: StageSwitches { warp: true, attention: true, uncertainty: true },
+        // The shipped model's own scoring: without the certainty product, DIS runs one direction only.
+        stages: StageSwitches { warp: true, attention: true, uncertainty: detector.scoring().uncertainty_product },
         polarity: Polarity::Unexplained,
         threshold: 0.5,
         min_region_area: 16,
