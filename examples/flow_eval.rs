@@ -8,9 +8,14 @@
 //! mean-EPE curve, against the oracle that removes the largest errors first).
 //!
 //! ```text
-//! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4]
+//! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05]
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors] [--variational 5] [--max 3]
 //! ```
+//!
+//! `--generate` renders one live run of `--frames` frames per domain with the simulator's default (`paper`)
+//! settings: its live-run offsets (≤ 0.3 m sideways, ≤ 5° of yaw) and its reference spacing (0.05 m, as the
+//! service's training and test sets); `--reference-spacing 0.3` gives the sparser `small` preset's spacing
+//! that the first measurements used.
 //!
 //! Other knobs: `--stride`, `--iterations`, `--blur`, `--finest`, `--min-gradient`, `--propagation`,
 //! `--tau-texture`, `--png DIR` (live | warped reference | EPE×10 | uncertainty per frame).
@@ -52,6 +57,7 @@ struct Args {
     data: PathBuf,
     generate: bool,
     frames: usize,
+    reference_spacing_m: f64,
     max_per_domain: usize,
     prior: Prior,
     png: Option<PathBuf>,
@@ -64,6 +70,7 @@ fn parse() -> Res<Args> {
         data: PathBuf::from("/tmp/vd_sim"),
         generate: false,
         frames: 4,
+        reference_spacing_m: Preset::Paper.config().reference_spacing_m,
         max_per_domain: usize::MAX,
         prior: Prior::None,
         png: None,
@@ -77,6 +84,7 @@ fn parse() -> Res<Args> {
             "--data" => a.data = v()?.into(),
             "--generate" => (a.data, a.generate) = (v()?.into(), true),
             "--frames" => a.frames = v()?.parse()?,
+            "--reference-spacing" => a.reference_spacing_m = v()?.parse()?,
             "--max" => a.max_per_domain = v()?.parse()?,
             "--prior" => {
                 a.prior = match v()?.as_str() {
@@ -232,9 +240,9 @@ fn generate(a: &Args) -> Res<()> {
     let cfg = sim::SimConfig {
         live_runs: 1,
         live_frames: a.frames,
-        reference_spacing_m: 0.3,
+        reference_spacing_m: a.reference_spacing_m,
         live_segment_m: 3.0,
-        ..Preset::Small.config()
+        ..Preset::Paper.config()
     };
     let t = Instant::now();
     sim::generate(&a.data, &cfg, "flow-eval", 7, &Domain::ALL)?;
