@@ -12,7 +12,7 @@
 //!
 //! Ties go to the lower index on both sides, as a plain argmax would.
 
-use nalgebra::{DMatrix, DMatrixView};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
@@ -29,19 +29,20 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
     if n == 0 || m == 0 {
         return Vec::new();
     }
-    // Cell-major data is column-major d×n (d×m); similarity = Aᵀ·B is n×m, column j contiguous. Aᵀ is a
-    // strided view, so the product goes to nalgebra's blocked GEMM (matrixmultiply): MNN + RANSAC over 21
-    // references took 98–100 ms instead of 654–675 ms with `tr_mul`'s dot product per entry
-    // (benches/README.md). The columns are split across threads (one reference searched in full is what
-    // the window of the others waits for).
-    let at = DMatrixView::from_slice_with_strides(a.as_slice(), n, d, d, 1);
+    // Cell-major data is row-major n×d (and column-major d×m); similarity = A·B is n×m, column j
+    // contiguous, one call of nalgebra's blocked GEMM (matrixmultiply): MNN + RANSAC over 21 references
+    // took 98–100 ms instead of 654–675 ms with `tr_mul`'s dot product per entry (benches/README.md). Both
+    // sides are copied into owned matrices: a strided view of A makes nalgebra's path for thin products
+    // index out of bounds (test below). The columns are split across threads (the window of the other
+    // references waits for this one search).
+    let am = DMatrix::from_row_slice(n, d, a.as_slice());
     let parts: Vec<Best> = b
         .as_slice()
         .par_chunks(FULL_SEARCH_CHUNK * d)
         .enumerate()
         .map(|(chunk, values)| {
             let columns = values.len() / d;
-            let sim = at * DMatrixView::from_slice(values, d, columns);
+            let sim = &am * DMatrix::from_column_slice(d, columns, values);
             let mut best = Best::new(n, m);
             for (k, column) in sim.as_slice().chunks_exact(n).enumerate() {
                 for (i, &v) in column.iter().enumerate() {
@@ -89,7 +90,6 @@ pub fn windowed_mutual_nearest_neighbours(
             cells.iter().for_each(|&i| tile_a.extend_from_slice(a.cell(i)));
             tile_b.clear();
             targets.iter().for_each(|&j| tile_b.extend_from_slice(b.cell(j)));
-            // Row-major cells × values (a strided view of it trips nalgebra's small-product path).
             let at = DMatrix::from_row_slice(cells.len(), d, &tile_a);
             let bm = DMatrix::from_column_slice(d, targets.len(), &tile_b);
             let sim = at * bm;
@@ -233,6 +233,27 @@ mod tests {
 
     fn identity(grid: &DescriptorGrid) -> Vec<Option<[f64; 2]>> {
         (0..grid.len()).map(|i| Some([(i % grid.cols()) as f64, (i / grid.cols()) as f64])).collect()
+    }
+
+    /// Mutual nearest neighbours by dot products one pair at a time.
+    fn naive(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<(usize, usize)> {
+        let dot = |i: usize, j: usize| a.cell(i).iter().zip(b.cell(j)).map(|(x, y)| x * y).sum::<f32>();
+        let argmax = |n: usize, f: &dyn Fn(usize) -> f32| (0..n).max_by(|&p, &q| f(p).total_cmp(&f(q)).then(q.cmp(&p)));
+        (0..a.len())
+            .filter_map(|i| {
+                let j = argmax(b.len(), &|j| dot(i, j))?;
+                (argmax(a.len(), &|k| dot(k, j)) == Some(i)).then_some((i, j))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_full_search_agrees_with_pairwise_dot_products_whatever_the_shapes() {
+        // 7 × 43 = 301 reference cells: the last thread's share is a single column; 1 × 1 and 1 × 5 grids.
+        for (a, b) in [((7, 43), (7, 43)), ((1, 1), (1, 1)), ((1, 5), (7, 43)), ((30, 40), (30, 40))] {
+            let (a, b) = (random_grid(a.0, a.1, 24, 7), random_grid(b.0, b.1, 24, 8));
+            assert_eq!(mutual_nearest_neighbours(&a, &b), naive(&a, &b));
+        }
     }
 
     #[test]
