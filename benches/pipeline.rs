@@ -58,6 +58,7 @@ fn bench(c: &mut Criterion) {
         threshold: 0.5,
         min_region_area: 16,
         matched: 10,
+        attention: params,
     };
     let prior = match_sequence(&live_grid, &grids[10..11], 0, &params)[0].as_ref().and_then(|m| m.homography);
     let (live_gray, ref_gray) = (live.to_gray(), references[10].to_gray());

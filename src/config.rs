@@ -13,6 +13,7 @@ use serde::Deserialize;
 use toml::{Table, Value};
 
 use crate::index::PairingParams;
+use crate::vision::attention::AttentionParams;
 
 const DEFAULTS: &str = include_str!("../config/default.toml");
 const ENV_PREFIX: &str = "CHANGEDET__";
@@ -29,6 +30,8 @@ pub struct Config {
     pub limits: LimitsConfig,
     /// Pairing defaults (overridable per request).
     pub pairing: PairingParams,
+    /// Stage 2's matching.
+    pub attention: AttentionConfig,
     /// ONNX Runtime.
     pub inference: InferenceConfig,
     /// Logging.
@@ -137,6 +140,25 @@ pub struct LogConfig {
     pub format: LogFormat,
 }
 
+/// `[attention]`.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AttentionConfig {
+    /// Window radius (cells) of the search in the sequence's other references; 0 = every pair.
+    pub search_radius_cells: usize,
+}
+
+/// Largest `attention.search_radius_cells`: beyond it the window covers any grid a model here produces.
+pub const MAX_SEARCH_RADIUS_CELLS: usize = 64;
+
+impl AttentionConfig {
+    /// Stage 2's settings with this search window.
+    pub fn params(&self) -> AttentionParams {
+        let search_radius_cells = (self.search_radius_cells > 0).then_some(self.search_radius_cells);
+        AttentionParams { search_radius_cells, ..AttentionParams::default() }
+    }
+}
+
 /// Log line format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -229,6 +251,12 @@ impl Config {
         ];
         if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(key_error(*key, "must be greater than 0"));
+        }
+        if self.attention.search_radius_cells > MAX_SEARCH_RADIUS_CELLS {
+            return Err(key_error(
+                "attention.search_radius_cells",
+                format!("must be at most {MAX_SEARCH_RADIUS_CELLS} (0 searches every pair)"),
+            ));
         }
         if self.inference.sessions_per_model > MAX_SESSIONS_PER_MODEL {
             return Err(key_error(
@@ -402,6 +430,19 @@ mod tests {
         assert!(err.to_string().contains("server.cpu_workers"), "{err}");
         let c = Config::load_from(None, env(&[("CHANGEDET__SERVER__CPU_WORKERS", "3")])).unwrap();
         assert_eq!(c.server.cpu_worker_count(), 3);
+    }
+
+    #[test]
+    fn the_attention_search_window_is_configured_and_bounded() {
+        let default = Config::defaults().attention.params();
+        assert_eq!(default, AttentionParams::default());
+        assert_eq!(default.search_radius_cells, Some(6));
+        let every_pair = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "0")])).unwrap();
+        assert_eq!(every_pair.attention.params().search_radius_cells, None);
+        let wide = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "64")])).unwrap();
+        assert_eq!(wide.attention.params().search_radius_cells, Some(64));
+        let err = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "65")])).unwrap_err();
+        assert!(err.to_string().contains("attention.search_radius_cells") && err.to_string().contains("64"), "{err}");
     }
 
     #[test]

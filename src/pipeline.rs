@@ -38,6 +38,8 @@ pub struct Settings {
     pub min_region_area: usize,
     /// Position of the matched frame in the sequence.
     pub matched: usize,
+    /// Stage 2's matching (`[attention]` of the configuration).
+    pub attention: AttentionParams,
 }
 
 /// What stages 1–2 produce: the inputs of the change detector.
@@ -110,7 +112,7 @@ pub fn prepare(
     let (w, h) = descriptor.input_size();
     let (live, reference) = (resize_bilinear(live, w, h), resize_bilinear(reference, w, h));
     let live_grid = timings.time("descriptors", || descriptor.describe(&live))?;
-    let params = AttentionParams::default();
+    let params = settings.attention;
     let attending = settings.stages.attention && settings.polarity != Polarity::None;
     let (matches, prior) = timings.time("attention", || {
         if attending {
@@ -205,6 +207,7 @@ mod tests {
             threshold: 0.5,
             min_region_area: 1,
             matched: 0,
+            attention: AttentionParams::default(),
         };
         let mut timings = Timings::default();
         let prepared =
@@ -241,6 +244,7 @@ mod tests {
                 threshold: 0.5,
                 min_region_area: 1,
                 matched: 0,
+                attention: AttentionParams::default(),
             };
             prepare(descriptor, None, &live, &reference, &[], &settings, &mut Timings::default()).unwrap()
         };

@@ -180,6 +180,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         threshold: 0.5,
         min_region_area: 1,
         matched: 0,
+        attention: config.attention.params(),
     };
     let mut frames = Vec::new();
     let mut unpaired = HashMap::new();

@@ -157,6 +157,7 @@ impl Service {
             threshold: options.threshold.unwrap_or(detector.scoring().threshold(stages.uncertainty)),
             min_region_area: options.min_region_area_px.unwrap_or(DEFAULT_MIN_REGION_AREA) as usize,
             matched,
+            attention: self.inner.attention,
         };
         let limits = self.inner.limits.clone();
         let image = input.image.clone();

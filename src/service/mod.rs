@@ -31,6 +31,7 @@ use crate::error::{Error, Result};
 use crate::index::PairingParams;
 use crate::inference::{ModelInfo, Models, RuntimeInfo};
 use crate::storage::Storage;
+use crate::vision::attention::AttentionParams;
 use site_indexes::SiteIndexes;
 
 /// Who is calling. Today every caller is anonymous; API keys and roles come
@@ -59,6 +60,8 @@ struct Inner {
     indexes: SiteIndexes,
     limits: LimitsConfig,
     pairing: PairingParams,
+    /// Stage 2's matching settings.
+    attention: AttentionParams,
     /// Bounds CPU-heavy work (decoding, vision, inference) and refuses what cannot start in time.
     cpu: Admission,
     runtime: RuntimeInfo,
@@ -84,13 +87,14 @@ impl Service {
         storage: Storage,
         limits: LimitsConfig,
         pairing: PairingParams,
+        attention: AttentionParams,
         runtime: RuntimeInfo,
         models: Models,
         cpu: Admission,
     ) -> anyhow::Result<Self> {
         let indexes = SiteIndexes::load(&storage.db).await?;
         let models = Arc::new(models);
-        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, cpu, runtime, models }) })
+        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, attention, cpu, runtime, models }) })
     }
 
     /// The configured input limits.
