@@ -172,7 +172,7 @@ pub fn match_sequence(
     params: &AttentionParams,
 ) -> Vec<Option<ReferenceMatch>> {
     let usable = |r: &DescriptorGrid| r.same_layout(live);
-    let mut anchor = references.get(matched).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
+    let anchor = references.get(matched).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
     let window = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
         let expected: Vec<Option<[f64; 2]>> =
             (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
@@ -191,7 +191,7 @@ pub fn match_sequence(
         })
         .collect();
     if let Some(slot) = found.get_mut(matched) {
-        *slot = anchor.take();
+        *slot = anchor;
     }
     found
 }

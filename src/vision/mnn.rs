@@ -80,14 +80,14 @@ pub fn windowed_mutual_nearest_neighbours(
     let (mut tile_a, mut tile_b) = (Vec::new(), Vec::new());
     for tile_row in (0..a.rows()).step_by(TILE.0) {
         for tile_col in (0..a.cols()).step_by(TILE.1) {
-            let cells: Vec<usize> = (tile_row..(tile_row + TILE.0).min(a.rows()))
+            let cells: Vec<(usize, Window)> = (tile_row..(tile_row + TILE.0).min(a.rows()))
                 .flat_map(|r| (tile_col..(tile_col + TILE.1).min(a.cols())).map(move |c| r * a.cols() + c))
-                .filter(|&i| windows[i].is_some())
+                .filter_map(|i| windows[i].map(|w| (i, w)))
                 .collect();
-            let Some(union) = cells.iter().filter_map(|&i| windows[i]).reduce(Window::union) else { continue };
+            let Some(union) = cells.iter().map(|&(_, w)| w).reduce(Window::union) else { continue };
             let targets: Vec<usize> = union.cells(b.cols()).collect();
             tile_a.clear();
-            cells.iter().for_each(|&i| tile_a.extend_from_slice(a.cell(i)));
+            cells.iter().for_each(|&(i, _)| tile_a.extend_from_slice(a.cell(i)));
             tile_b.clear();
             targets.iter().for_each(|&j| tile_b.extend_from_slice(b.cell(j)));
             let at = DMatrix::from_row_slice(cells.len(), d, &tile_a);
@@ -95,8 +95,8 @@ pub fn windowed_mutual_nearest_neighbours(
             let sim = at * bm;
             for (column, &j) in sim.as_slice().chunks_exact(cells.len()).zip(&targets) {
                 let (row, col) = (j / b.cols(), j % b.cols());
-                for (&v, &i) in column.iter().zip(&cells) {
-                    if windows[i].is_some_and(|w| w.contains(row, col)) {
+                for (&v, &(i, window)) in column.iter().zip(&cells) {
+                    if window.contains(row, col) {
                         best.offer(i, j, v);
                     }
                 }
