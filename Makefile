@@ -81,7 +81,7 @@ CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
 	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector \
-	quantize-detector fixtures
+	regraph-detector quantize-detector fixtures
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -190,6 +190,9 @@ export-descriptor: $(VPY) eval-descriptor ## models/patch_descriptor.onnx (re-ev
 rescore-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json ## Re-choose the shipped detector's scoring on its validation site (weights unchanged)
 	cd training && $(VPY) -m changedet_training.rescore --model ../models/change_detector.onnx --domains flooring \
 	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
+
+regraph-detector: $(VPY) ## Rewrite the shipped detector's correlation layers into the current (faster) form, same weights
+	cd training && $(VPY) -m changedet_training.regraph --model ../models/change_detector.onnx --out ../models/change_detector.onnx
 
 quantize-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json ## int8 copy of the shipped detector (the default), calibrated and rescored on its validation site
 	cd training && $(VPY) -m changedet_training.quantize --model ../models/change_detector.onnx --domains flooring \
