@@ -105,7 +105,35 @@ impl Template {
     }
 
     /// Samples the source at displacement `u` into `buf`; returns its mean.
+    ///
+    /// The displacement is the same for every pixel of the patch, so are its bilinear weights: where the
+    /// patch and its right and lower neighbours lie inside the source, rows are read directly with the four
+    /// weights computed once (a fifth of stage 1's time went to per-pixel clamping and `floor` before);
+    /// elsewhere each pixel is sampled with clamping to the border.
     fn sample(&self, source: &GrayImage, u: [f32; 2], buf: &mut [f32]) -> f32 {
+        let (shift_x, shift_y) = (u[0].floor(), u[1].floor());
+        let (left, top) = (self.ox as f32 + shift_x, self.oy as f32 + shift_y);
+        // The last origin whose patch keeps one more column (row) inside the source.
+        let last = |len: usize| len.checked_sub(self.p + 1).map(|v| v as f32);
+        let inside = |origin: f32, len: usize| last(len).is_some_and(|l| (0.0..=l).contains(&origin));
+        if inside(left, source.width()) && inside(top, source.height()) {
+            let (fx, fy) = (u[0] - shift_x, u[1] - shift_y);
+            let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+            let (left, top) = (left as usize, top as usize);
+            let mut sum = 0.0;
+            for (y, out) in buf.chunks_exact_mut(self.p).enumerate() {
+                let upper = &source.row(top + y)[left..=left + self.p];
+                let lower = &source.row(top + y + 1)[left..=left + self.p];
+                for (x, v) in out.iter_mut().enumerate() {
+                    *v = upper[x] * weights[0]
+                        + upper[x + 1] * weights[1]
+                        + lower[x] * weights[2]
+                        + lower[x + 1] * weights[3];
+                    sum += *v;
+                }
+            }
+            return sum / buf.len() as f32;
+        }
         let mut k = 0;
         let mut sum = 0.0;
         for y in 0..self.p {
@@ -197,5 +225,37 @@ mod tests {
         let (fx, fy) = sobel(&flat);
         let r = Template::new(&flat, &fx, &fy, (16, 16), 8, 0.01).refine(&s, &[[0.5, 0.5]], 30);
         assert_eq!((r.u, r.confidence), ([0.5, 0.5], 0.0));
+    }
+
+    /// Inside the source the rows are read with the patch's four weights, at the border pixel by pixel
+    /// with clamping; both agree with bilinear sampling of each pixel, up to the rounding of `origin + u`.
+    #[test]
+    fn sampling_a_patch_agrees_with_sampling_each_pixel() {
+        let source = GrayImage::from_fn(40, 30, |x, y| ((x * 7 + y * 13) % 17) as f32 / 17.0 + 0.01 * (x * y) as f32);
+        let (gx, gy) = sobel(&source);
+        let shifts =
+            [[0.0, 0.0], [1.25, -0.75], [-3.6, 2.3], [5.999, 0.001], [-20.0, 4.5], [12.4, 9.8], [f32::NAN, 1.0]];
+        for origin in [(0, 0), (10, 8), (31, 21), (32, 22)] {
+            let tpl = Template::new(&source, &gx, &gy, origin, 8, 0.002);
+            for u in shifts {
+                let mut buf = vec![0.0; tpl.values.len()];
+                let mean = tpl.sample(&source, u, &mut buf);
+                let mut k = 0;
+                for y in 0..tpl.p {
+                    for x in 0..tpl.p {
+                        let [px, py] = [(tpl.ox + x) as f32 + u[0], (tpl.oy + y) as f32 + u[1]];
+                        let want = source.sample_clamped(px, py);
+                        assert!(
+                            (buf[k] - want).abs() < 1e-4 || (buf[k].is_nan() && want.is_nan()),
+                            "{} vs {want} at {x},{y} of {origin:?}, u {u:?}",
+                            buf[k]
+                        );
+                        k += 1;
+                    }
+                }
+                let sum: f32 = buf.iter().sum();
+                assert!((mean - sum / buf.len() as f32).abs() < 1e-5 || mean.is_nan());
+            }
+        }
     }
 }
