@@ -50,6 +50,11 @@ struct Loaded {
 fn create_session(bytes: &[u8], intra_threads: usize) -> Result<Session, String> {
     let env = environment().ok_or("the ONNX Runtime environment is not initialised")?;
     let mut builder = Session::builder(env).map_err(|e| e.to_string())?;
+    // ONNX Runtime's intra-op threads busy-wait for more work after every run by default. Between the two
+    // CNNs of a detection the Rust stages run on rayon's threads, and on a 2-core machine the spinning
+    // threads took a core from them: attention 79 → 50 ms, p50 297 → 245 ms with spinning off
+    // (benches/README.md, ninth session); the CNNs themselves got no slower.
+    builder = builder.with_config_entry("session.intra_op.allow_spinning", "0").map_err(|e| e.to_string())?;
     if intra_threads > 0 {
         builder = builder.with_intra_threads(intra_threads).map_err(|e| e.to_string())?;
     }
