@@ -7,7 +7,8 @@
 //! the inputs the previous stages produce, using the shipped models and both cores:
 //! flow (both directions, with the descriptor homography prior) and uncertainty, the forward flow alone
 //! (all a detection needs unless it asks for the certainty product), warp, live descriptors, MNN alone
-//! and MNN + RANSAC over the 21 references, the change detector, post-processing.
+//! (all 21 references in full; the 20 searched in windows, as stage 2 does) and MNN + RANSAC over the 21
+//! references, the change detector, post-processing.
 
 use changedet::config::Config;
 use changedet::domain::StageSwitches;
@@ -20,7 +21,7 @@ use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
 use changedet::vision::flow::{DisParams, dense_flow};
-use changedet::vision::mnn::mutual_nearest_neighbours;
+use changedet::vision::mnn::{mutual_nearest_neighbours, windowed_mutual_nearest_neighbours};
 use changedet::vision::regions::regions;
 use changedet::vision::uncertainty::{UncertaintyParams, align};
 use changedet::vision::warp::warp;
@@ -79,6 +80,17 @@ fn bench(c: &mut Criterion) {
     group.bench_function("live_descriptors", |b| b.iter(|| descriptor.describe(&live).unwrap()));
     group.bench_function("mnn_21_references", |b| {
         b.iter(|| grids.par_iter().map(|g| mutual_nearest_neighbours(&live_grid, g).len()).sum::<usize>())
+    });
+    // Stage 2's windows: where the matched reference's homography puts each live cell.
+    let anchor = prior.expect("the bench's matched reference has a homography");
+    let expected: Vec<Option<[f64; 2]>> =
+        (0..live_grid.len()).map(|i| anchor.apply(live_grid.centre(i)).map(|p| live_grid.grid_position(p))).collect();
+    let radius = params.search_radius_cells.expect("the default searches in a window");
+    group.bench_function("mnn_windowed_20_references", |b| {
+        b.iter(|| {
+            let others = grids.par_iter().enumerate().filter(|&(k, _)| k != 10);
+            others.map(|(_, g)| windowed_mutual_nearest_neighbours(&live_grid, g, &expected, radius).len()).sum::<usize>()
+        })
     });
     group.bench_function("mnn_ransac_21_references", |b| {
         b.iter(|| {
