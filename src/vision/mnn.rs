@@ -20,8 +20,9 @@ use super::descriptors::DescriptorGrid;
 /// Reference cells per thread of the full search.
 const FULL_SEARCH_CHUNK: usize = 300;
 
-/// Live cells per tile of [`windowed_mutual_nearest_neighbours`] (rows, columns).
-const TILE: (usize, usize) = (5, 8);
+/// Live cells per tile of [`windowed_mutual_nearest_neighbours`] (rows, columns): 6×8 took 24–27 ms for the
+/// 20 windowed references of `benches/pipeline.rs` where 5×8 took 28–32 ms, 3×8 32 ms, 4×20 30 ms.
+const TILE: (usize, usize) = (6, 8);
 
 /// Mutual nearest neighbours between two grids of the same layout, `(a cell, b cell)` in `a` order.
 pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<(usize, usize)> {
@@ -93,11 +94,14 @@ pub fn windowed_mutual_nearest_neighbours(
             let at = DMatrix::from_row_slice(cells.len(), d, &tile_a);
             let bm = DMatrix::from_column_slice(d, targets.len(), &tile_b);
             let sim = at * bm;
-            for (column, &j) in sim.as_slice().chunks_exact(cells.len()).zip(&targets) {
-                let (row, col) = (j / b.cols(), j % b.cols());
-                for (&v, &(i, window)) in column.iter().zip(&cells) {
-                    if window.contains(row, col) {
-                        best.offer(i, j, v);
+            // Column t of `sim` is target t of the union (row-major in it); only a cell's own window counts.
+            let (values, width) = (sim.as_slice(), union.cols.1 - union.cols.0 + 1);
+            for (k, &(i, window)) in cells.iter().enumerate() {
+                for row in window.rows.0..=window.rows.1 {
+                    let first = (row - union.rows.0) * width;
+                    for col in window.cols.0..=window.cols.1 {
+                        let t = first + col - union.cols.0;
+                        best.offer(i, row * b.cols() + col, values[t * cells.len() + k]);
                     }
                 }
             }
@@ -128,10 +132,6 @@ impl Window {
     fn union(self, other: Self) -> Self {
         let hull = |a: (usize, usize), b: (usize, usize)| (a.0.min(b.0), a.1.max(b.1));
         Self { rows: hull(self.rows, other.rows), cols: hull(self.cols, other.cols) }
-    }
-
-    fn contains(&self, row: usize, col: usize) -> bool {
-        (self.rows.0..=self.rows.1).contains(&row) && (self.cols.0..=self.cols.1).contains(&col)
     }
 
     /// Row-major cell indices of the window in a grid of `cols` columns.
