@@ -89,7 +89,9 @@ fn bench(c: &mut Criterion) {
     group.bench_function("mnn_windowed_20_references", |b| {
         b.iter(|| {
             let others = grids.par_iter().enumerate().filter(|&(k, _)| k != 10);
-            others.map(|(_, g)| windowed_mutual_nearest_neighbours(&live_grid, g, &expected, radius).len()).sum::<usize>()
+            others
+                .map(|(_, g)| windowed_mutual_nearest_neighbours(&live_grid, g, &expected, radius).len())
+                .sum::<usize>()
         })
     });
     group.bench_function("mnn_ransac_21_references", |b| {

@@ -169,12 +169,12 @@ impl<T: Pixel> Image<T> {
         let ym = (self.height - 1) as f32;
         let x = x.clamp(0.0, xm);
         let y = y.clamp(0.0, ym);
-        let x0 = x.floor();
-        let y0 = y.floor();
-        let fx = x - x0;
-        let fy = y - y0;
-        let x0 = x0 as usize;
-        let y0 = y0 as usize;
+        // Truncation is the floor of the clamped, non-negative coordinates (and 0 for NaN, as before); unlike
+        // `f32::floor` it needs no call into libm on the baseline x86-64 target (2 % of a detection's CPU).
+        let x0 = x as usize;
+        let y0 = y as usize;
+        let fx = x - x0 as f32;
+        let fy = y - y0 as f32;
         let x1 = (x0 + 1).min(self.width - 1);
         let y1 = (y0 + 1).min(self.height - 1);
         let r0 = y0 * self.width;
