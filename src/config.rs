@@ -146,10 +146,15 @@ pub struct LogConfig {
 pub struct AttentionConfig {
     /// Window radius (cells) of the search in the sequence's other references; 0 = every pair.
     pub search_radius_cells: usize,
+    /// Decoded reference descriptor grids kept in memory between detections; 0 = none.
+    pub reference_grid_cache: usize,
 }
 
 /// Largest `attention.search_radius_cells`: beyond it the window covers any grid a model here produces.
 pub const MAX_SEARCH_RADIUS_CELLS: usize = 64;
+
+/// Largest `attention.reference_grid_cache`: 4096 grids of the shipped model hold 2.5 GB.
+pub const MAX_REFERENCE_GRID_CACHE: usize = 4096;
 
 impl AttentionConfig {
     /// Stage 2's settings with this search window.
@@ -256,6 +261,12 @@ impl Config {
             return Err(key_error(
                 "attention.search_radius_cells",
                 format!("must be at most {MAX_SEARCH_RADIUS_CELLS} (0 searches every pair)"),
+            ));
+        }
+        if self.attention.reference_grid_cache > MAX_REFERENCE_GRID_CACHE {
+            return Err(key_error(
+                "attention.reference_grid_cache",
+                format!("must be at most {MAX_REFERENCE_GRID_CACHE} (each grid of the shipped model holds 0.6 MB)"),
             ));
         }
         if self.inference.sessions_per_model > MAX_SESSIONS_PER_MODEL {
@@ -443,6 +454,18 @@ mod tests {
         assert_eq!(wide.attention.params().search_radius_cells, Some(64));
         let err = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "65")])).unwrap_err();
         assert!(err.to_string().contains("attention.search_radius_cells") && err.to_string().contains("64"), "{err}");
+    }
+
+    #[test]
+    fn the_reference_grid_cache_is_configured_and_bounded() {
+        assert_eq!(Config::defaults().attention.reference_grid_cache, 128);
+        let off = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__REFERENCE_GRID_CACHE", "0")])).unwrap();
+        assert_eq!(off.attention.reference_grid_cache, 0);
+        let err = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__REFERENCE_GRID_CACHE", "4097")])).unwrap_err();
+        assert!(
+            err.to_string().contains("attention.reference_grid_cache") && err.to_string().contains("4096"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! badly aligned pixels; the paper's intent (suppress changes where the warp
 //! cannot be trusted) is the product with `1 − u`.
 
+use std::borrow::Borrow;
 use std::time::Instant;
 
 use crate::domain::{StageSwitches, StageTiming};
@@ -100,12 +101,12 @@ impl Timings {
 
 /// Stages 1 and 2: live descriptors, matching against the sequence, the attention mask, alignment and warp.
 /// Alignment is DIS seeded with the matched reference's homography, or the learned `aligner` when given.
-pub fn prepare(
+pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     descriptor: &PatchDescriptor,
     aligner: Option<&Aligner>,
     live: &RgbImage,
     reference: &RgbImage,
-    sequence: &[DescriptorGrid],
+    sequence: &[G],
     settings: &Settings,
     timings: &mut Timings,
 ) -> Result<Prepared, String> {
@@ -122,6 +123,7 @@ pub fn prepare(
         } else {
             let prior = sequence
                 .get(settings.matched)
+                .map(G::borrow)
                 .filter(|r| r.same_layout(&live_grid))
                 .and_then(|r| match_reference(&live_grid, r, &params).homography);
             (Vec::new(), prior)
@@ -210,8 +212,16 @@ mod tests {
             attention: AttentionParams::default(),
         };
         let mut timings = Timings::default();
-        let prepared =
-            prepare(descriptor, models.aligner.as_ref(), &frame, &frame, &[], &settings, &mut timings).unwrap();
+        let prepared = prepare(
+            descriptor,
+            models.aligner.as_ref(),
+            &frame,
+            &frame,
+            &[] as &[DescriptorGrid],
+            &settings,
+            &mut timings,
+        )
+        .unwrap();
         assert!(timings.0.iter().any(|t| t.stage == "alignment"));
         let uncertainty = prepared.uncertainty.as_ref().expect("the settings ask for the certainty product");
         for (x, y) in [(100, 100), (300, 200), (631, 479)] {
@@ -246,7 +256,8 @@ mod tests {
                 matched: 0,
                 attention: AttentionParams::default(),
             };
-            prepare(descriptor, None, &live, &reference, &[], &settings, &mut Timings::default()).unwrap()
+            let none: &[DescriptorGrid] = &[];
+            prepare(descriptor, None, &live, &reference, none, &settings, &mut Timings::default()).unwrap()
         };
         let (with, without) = (run(true, true), run(true, false));
         assert!(with.uncertainty.is_some());

@@ -47,16 +47,9 @@ impl Application {
             Duration::from_millis(server.admission_wait_ms),
             server.retry_after_s,
         );
-        let service = Service::new(
-            storage,
-            config.limits.clone(),
-            config.pairing,
-            config.attention.params(),
-            runtime,
-            models,
-            admission,
-        )
-        .await?;
+        let service =
+            Service::new(storage, config.limits.clone(), config.pairing, config.attention, runtime, models, admission)
+                .await?;
         let http = TcpListener::bind(config.server.http_addr)
             .await
             .with_context(|| format!("binding HTTP on {}", config.server.http_addr))?;

@@ -2,6 +2,7 @@
 //! the sequence's descriptors, run the pipeline on the blocking pool, store
 //! the live frame, mask and confidence map as blobs and the result as one row.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use bytes::Bytes;
@@ -88,8 +89,10 @@ pub struct DetectionOutcome {
 
 /// What the store holds for a frame of the reference sequence.
 enum StoredFrame {
-    /// Its descriptors, computed at registration.
-    Descriptors(Bytes),
+    /// Its descriptors, computed at registration, already decoded ([`super::GridCache`]).
+    Cached(Arc<DescriptorGrid>),
+    /// Its descriptors, computed at registration: the blob key and its bytes.
+    Descriptors(String, Bytes),
     /// Only its image (registered while no descriptor model was configured).
     Image(Bytes),
 }
@@ -138,7 +141,10 @@ impl Service {
         let mut sequence_blobs = Vec::with_capacity(paired.sequence.len());
         for frame in &paired.sequence {
             sequence_blobs.push(match &frame.reference.descriptor_key {
-                Some(key) => StoredFrame::Descriptors(blobs.get(key).await.map_err(Error::Internal)?),
+                Some(key) => match self.inner.grids.get(key) {
+                    Some(grid) => StoredFrame::Cached(grid),
+                    None => StoredFrame::Descriptors(key.clone(), blobs.get(key).await.map_err(Error::Internal)?),
+                },
                 None => StoredFrame::Image(blobs.get(&frame.reference.blob_key).await.map_err(Error::Internal)?),
             });
         }
@@ -163,6 +169,7 @@ impl Service {
         let image = input.image.clone();
         let return_probability = options.return_probability;
         let cpu_models = models.clone();
+        let service = self.clone();
         let (checked, detected, mask_bytes, probability_bytes, timings) = self
             .run_cpu(move || {
                 let (descriptor, detector) = (
@@ -177,11 +184,17 @@ impl Service {
                     sequence_blobs
                         .iter()
                         .map(|stored| match stored {
-                            StoredFrame::Descriptors(bytes) => DescriptorGrid::decode(bytes)
-                                .ok_or_else(|| Error::internal(anyhow::anyhow!("stored descriptors are corrupt"))),
+                            StoredFrame::Cached(grid) => Ok(Arc::clone(grid)),
+                            StoredFrame::Descriptors(key, bytes) => {
+                                let grid = DescriptorGrid::decode(bytes).map(Arc::new).ok_or_else(|| {
+                                    Error::internal(anyhow::anyhow!("stored descriptors are corrupt"))
+                                })?;
+                                service.inner.grids.insert(key, Arc::clone(&grid));
+                                Ok(grid)
+                            }
                             StoredFrame::Image(bytes) => {
                                 let (_, rgb) = decode_image(bytes, &limits)?;
-                                descriptor.describe(&rgb).map_err(internal)
+                                descriptor.describe(&rgb).map(Arc::new).map_err(internal)
                             }
                         })
                         .collect::<Result<Vec<_>>>()

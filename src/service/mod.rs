@@ -9,6 +9,7 @@ mod admission;
 mod batch;
 mod changes;
 mod detect;
+mod grid_cache;
 mod image_check;
 mod pairing;
 mod png;
@@ -26,12 +27,13 @@ pub use image_check::{CheckedImage, decode_image};
 pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};
 pub use references::{NearbyReference, RegisterInput};
 
-use crate::config::{LimitsConfig, StorageConfig};
+use crate::config::{AttentionConfig, LimitsConfig, StorageConfig};
 use crate::error::{Error, Result};
 use crate::index::PairingParams;
 use crate::inference::{ModelInfo, Models, RuntimeInfo};
 use crate::storage::Storage;
 use crate::vision::attention::AttentionParams;
+use grid_cache::GridCache;
 use site_indexes::SiteIndexes;
 
 /// Who is calling. Today every caller is anonymous; API keys and roles come
@@ -62,6 +64,8 @@ struct Inner {
     pairing: PairingParams,
     /// Stage 2's matching settings.
     attention: AttentionParams,
+    /// Decoded reference descriptors of recent sequences.
+    grids: GridCache,
     /// Bounds CPU-heavy work (decoding, vision, inference) and refuses what cannot start in time.
     cpu: Admission,
     runtime: RuntimeInfo,
@@ -87,14 +91,17 @@ impl Service {
         storage: Storage,
         limits: LimitsConfig,
         pairing: PairingParams,
-        attention: AttentionParams,
+        attention: AttentionConfig,
         runtime: RuntimeInfo,
         models: Models,
         cpu: Admission,
     ) -> anyhow::Result<Self> {
         let indexes = SiteIndexes::load(&storage.db).await?;
         let models = Arc::new(models);
-        Ok(Self { inner: Arc::new(Inner { storage, indexes, limits, pairing, attention, cpu, runtime, models }) })
+        let grids = GridCache::new(attention.reference_grid_cache);
+        let attention = attention.params();
+        let inner = Inner { storage, indexes, limits, pairing, attention, grids, cpu, runtime, models };
+        Ok(Self { inner: Arc::new(inner) })
     }
 
     /// The configured input limits.

@@ -16,6 +16,8 @@
 //! window around that position ([`AttentionParams::search_radius_cells`]), in
 //! parallel. Without that homography every reference is searched in full.
 
+use std::borrow::Borrow;
+
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
@@ -164,15 +166,15 @@ pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Pola
 /// Matches every reference of the sequence, in order; `None` for a grid whose layout differs from the
 /// live one (descriptors of another model), which then takes no part. `matched` is the position of the
 /// reference stage 1 aligns: it is searched in full, and its homography sets the windows of the others
-/// (see the module docs).
-pub fn match_sequence(
+/// (see the module docs). The grids may be owned or shared (`Arc`, as the service's cache holds them).
+pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
     live: &DescriptorGrid,
-    references: &[DescriptorGrid],
+    references: &[G],
     matched: usize,
     params: &AttentionParams,
 ) -> Vec<Option<ReferenceMatch>> {
     let usable = |r: &DescriptorGrid| r.same_layout(live);
-    let anchor = references.get(matched).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
+    let anchor = references.get(matched).map(G::borrow).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
     let window = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
         let expected: Vec<Option<[f64; 2]>> =
             (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
@@ -182,6 +184,7 @@ pub fn match_sequence(
         .par_iter()
         .enumerate()
         .map(|(k, r)| {
+            let r = r.borrow();
             (k != matched && usable(r)).then(|| match &window {
                 Some((expected, radius)) => {
                     verify(live, r, windowed_mutual_nearest_neighbours(live, r, expected, *radius), params)
