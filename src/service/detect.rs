@@ -89,7 +89,7 @@ pub struct DetectionOutcome {
 
 /// What the store holds for a frame of the reference sequence.
 enum StoredFrame {
-    /// Its descriptors, computed at registration, already decoded ([`super::GridCache`]).
+    /// Its descriptors, computed at registration, already decoded ([`super::grid_cache::GridCache`]).
     Cached(Arc<DescriptorGrid>),
     /// Its descriptors, computed at registration: the blob key and its bytes.
     Descriptors(String, Bytes),

@@ -100,7 +100,10 @@ def regraph(model: onnx.ModelProto) -> tuple[onnx.ModelProto, list[str]]:
         v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
         for v in [*inferred.value_info, *inferred.input]
     }
-    changed = [layer for layer in LAYERS if _splice(out.graph, f"/{layer}/", Correlation(*settings[layer]).eval(), shapes)]
+    changed = []
+    for layer in LAYERS:
+        if _splice(out.graph, f"/{layer}/", Correlation(*settings[layer]).eval(), shapes):
+            changed.append(layer)
     return out, changed
 
 

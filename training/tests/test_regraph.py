@@ -24,9 +24,8 @@ def correlate_by_slices(f1, f2, max_displacement, stride):
 
 def ops_in(model: onnx.ModelProto, namespace: str) -> set[str]:
     """Operator types of the nodes of ``namespace``, not counting those ``regraph`` added (``NAMESPACEgemm/``)."""
-    return {
-        n.op_type for n in model.graph.node if n.name.startswith(namespace) and not n.name.startswith(namespace + "gemm/")
-    }
+    added = namespace + "gemm/"
+    return {n.op_type for n in model.graph.node if n.name.startswith(namespace) and not n.name.startswith(added)}
 
 
 def added_ops(model: onnx.ModelProto, namespace: str) -> set[str]:

@@ -11,9 +11,8 @@ half of the int8 detector's time in those ≈ 600 small memory-bound nodes. ``co
 same products as batched matrix products: each image row is cut into tiles of ``TILE`` pixels, a tile's
 f1 vectors are multiplied by the f2 vectors of every cell its displacements can reach (one Gather, the
 candidates as rows so that only f1 and the output are transposed), and the wanted band is picked out of
-the product (one GatherElements). That computes a few times more
-products than needed but as one MatMul, 4–5× faster in ONNX Runtime at the lite model's two levels
-(docs/results.md, ninth session).
+the product (one GatherElements). That computes a few times more products than needed, but as one MatMul:
+5–13× faster in ONNX Runtime at the lite model's two levels (docs/results.md, ninth session).
 """
 
 from __future__ import annotations
