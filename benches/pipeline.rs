@@ -21,7 +21,7 @@ use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
 use changedet::vision::flow::{DisParams, dense_flow};
-use changedet::vision::mnn::{mutual_nearest_neighbours, windowed_mutual_nearest_neighbours};
+use changedet::vision::mnn::{WindowedSearch, mutual_nearest_neighbours};
 use changedet::vision::regions::regions;
 use changedet::vision::uncertainty::{UncertaintyParams, align};
 use changedet::vision::warp::warp;
@@ -88,10 +88,9 @@ fn bench(c: &mut Criterion) {
     let radius = params.search_radius_cells.expect("the default searches in a window");
     group.bench_function("mnn_windowed_20_references", |b| {
         b.iter(|| {
+            let search = WindowedSearch::new(&live_grid, &expected, radius);
             let others = grids.par_iter().enumerate().filter(|&(k, _)| k != 10);
-            others
-                .map(|(_, g)| windowed_mutual_nearest_neighbours(&live_grid, g, &expected, radius).len())
-                .sum::<usize>()
+            others.map(|(_, g)| search.matches(g).len()).sum::<usize>()
         })
     });
     group.bench_function("mnn_ransac_21_references", |b| {

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
 use super::image::Mask;
-use super::mnn::{mutual_nearest_neighbours, windowed_mutual_nearest_neighbours};
+use super::mnn::{WindowedSearch, mutual_nearest_neighbours};
 use super::ransac::{
     Correspondence, Homography, RansacConfig, RansacResult, estimate_fundamental, estimate_homography,
 };
@@ -175,20 +175,18 @@ pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
 ) -> Vec<Option<ReferenceMatch>> {
     let usable = |r: &DescriptorGrid| r.same_layout(live);
     let anchor = references.get(matched).map(G::borrow).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
-    let window = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
+    let search = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
         let expected: Vec<Option<[f64; 2]>> =
             (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
-        (expected, radius)
+        WindowedSearch::new(live, &expected, radius)
     });
     let mut found: Vec<Option<ReferenceMatch>> = references
         .par_iter()
         .enumerate()
         .map(|(k, r)| {
             let r = r.borrow();
-            (k != matched && usable(r)).then(|| match &window {
-                Some((expected, radius)) => {
-                    verify(live, r, windowed_mutual_nearest_neighbours(live, r, expected, *radius), params)
-                }
+            (k != matched && usable(r)).then(|| match &search {
+                Some(search) => verify(live, r, search.matches(r), params),
                 None => match_reference(live, r, params),
             })
         })

@@ -3,16 +3,19 @@
 //! Descriptors are unit vectors, so the nearest neighbour in L2 is the largest dot product. Two forms:
 //!
 //! * [`mutual_nearest_neighbours`] compares every pair: one blocked GEMM (matrixmultiply, through
-//!   nalgebra) of `n × d × m`; 1200 × 128 × 1200 for the shipped model, ≈ 9 ms per reference on one core.
-//! * [`windowed_mutual_nearest_neighbours`] compares a live cell only with the reference cells within a
+//!   nalgebra) of `n × d × m`; 1200 × 128 × 1200 for the shipped model, ≈ 5 ms per reference on one core.
+//! * [`WindowedSearch`] compares a live cell only with the reference cells within a
 //!   window around where it is expected (the "spatial window around the expected position"). The
 //!   live grid is cut into tiles; each tile is multiplied by the union of its cells' windows (a small GEMM,
 //!   so the vector units stay busy) and the products outside a cell's own window are ignored, so the result
 //!   does not depend on the tiling. A 6-cell window computes about a quarter of the products.
 //!
-//! Ties go to the lower index on both sides, as a plain argmax would.
+//! Ties go to the lower index on both sides, as a plain argmax would. Both forms take the row and column
+//! maxima of each product block in one pass over it, not by offering every product to both sides: that
+//! halved the time spent after the GEMM (the windowed search of one reference 2.3–2.8 → 1.6–1.9 ms, the
+//! full search 5.7–7.1 → 4.9–5.9 ms on one core, `examples` probe of benches/pipeline.rs's frames).
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
@@ -20,8 +23,9 @@ use super::descriptors::DescriptorGrid;
 /// Reference cells per thread of the full search.
 const FULL_SEARCH_CHUNK: usize = 300;
 
-/// Live cells per tile of [`windowed_mutual_nearest_neighbours`] (rows, columns): 6×8 took 24–27 ms for the
-/// 20 windowed references of `benches/pipeline.rs` where 5×8 took 28–32 ms, 3×8 32 ms, 4×20 30 ms.
+/// Live cells per tile of [`WindowedSearch`] (rows, columns): 6×8 took 24–27 ms for the
+/// 20 windowed references of `benches/pipeline.rs` where 5×8 took 28–32 ms, 3×8 32 ms, 4×20 30 ms; with
+/// the window read out of a row-major product, 4×8, 8×8 and 6×10 were within the noise of 6×8.
 const TILE: (usize, usize) = (6, 8);
 
 /// Mutual nearest neighbours between two grids of the same layout, `(a cell, b cell)` in `a` order.
@@ -44,11 +48,13 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
         .map(|(chunk, values)| {
             let columns = values.len() / d;
             let sim = &am * DMatrix::from_column_slice(d, columns, values);
+            // Column k of the n × columns product is row k of a row-major columns × n block.
+            let (for_b, for_a) = maxima(sim.as_slice(), columns, n);
             let mut best = Best::new(n, m);
-            for (k, column) in sim.as_slice().chunks_exact(n).enumerate() {
-                for (i, &v) in column.iter().enumerate() {
-                    best.offer(i, chunk * FULL_SEARCH_CHUNK + k, v);
-                }
+            let first = chunk * FULL_SEARCH_CHUNK;
+            best.in_a[first..first + columns].copy_from_slice(&for_b);
+            for (i, (k, v)) in for_a.into_iter().enumerate() {
+                best.in_b[i] = (first + k, v);
             }
             best
         })
@@ -60,54 +66,136 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
     best.mutual()
 }
 
-/// Mutual nearest neighbours where live cell `i` of `a` may only match the cells of `b` within `radius`
-/// cells (rows and columns) of `expected[i]`, its expected position in `b`'s grid coordinates
-/// (`[column, row]`, cell centres at integers); a cell expected nowhere (`None`) matches nothing.
-/// With a radius that covers the grid this is [`mutual_nearest_neighbours`].
-pub fn windowed_mutual_nearest_neighbours(
-    a: &DescriptorGrid,
-    b: &DescriptorGrid,
-    expected: &[Option<[f64; 2]>],
-    radius: usize,
-) -> Vec<(usize, usize)> {
-    let (n, m, d) = (a.len(), b.len(), a.dim());
-    assert_eq!(expected.len(), n, "one expected position per live cell");
-    if n == 0 || m == 0 {
-        return Vec::new();
-    }
-    // Each cell's window, inclusive row and column ranges of `b`, clamped to the grid.
-    let windows: Vec<Option<Window>> = expected.iter().map(|e| e.and_then(|p| Window::around(p, radius, b))).collect();
-    let mut best = Best::new(n, m);
-    let (mut tile_a, mut tile_b) = (Vec::new(), Vec::new());
-    for tile_row in (0..a.rows()).step_by(TILE.0) {
-        for tile_col in (0..a.cols()).step_by(TILE.1) {
-            let cells: Vec<(usize, Window)> = (tile_row..(tile_row + TILE.0).min(a.rows()))
-                .flat_map(|r| (tile_col..(tile_col + TILE.1).min(a.cols())).map(move |c| r * a.cols() + c))
-                .filter_map(|i| windows[i].map(|w| (i, w)))
-                .collect();
-            let Some(union) = cells.iter().map(|&(_, w)| w).reduce(Window::union) else { continue };
-            let targets: Vec<usize> = union.cells(b.cols()).collect();
-            tile_a.clear();
-            cells.iter().for_each(|&(i, _)| tile_a.extend_from_slice(a.cell(i)));
-            tile_b.clear();
-            targets.iter().for_each(|&j| tile_b.extend_from_slice(b.cell(j)));
-            let at = DMatrix::from_row_slice(cells.len(), d, &tile_a);
-            let bm = DMatrix::from_column_slice(d, targets.len(), &tile_b);
-            let sim = at * bm;
-            // Column t of `sim` is target t of the union (row-major in it); only a cell's own window counts.
-            let (values, width) = (sim.as_slice(), union.cols.1 - union.cols.0 + 1);
-            for (k, &(i, window)) in cells.iter().enumerate() {
-                for row in window.rows.0..=window.rows.1 {
-                    let first = (row - union.rows.0) * width;
-                    for col in window.cols.0..=window.cols.1 {
-                        let t = first + col - union.cols.0;
-                        best.offer(i, row * b.cols() + col, values[t * cells.len() + k]);
-                    }
-                }
+/// Mutual nearest neighbours where live cell `i` of `a` may only match the cells of a reference within
+/// `radius` cells (rows and columns) of `expected[i]`, its expected position in the reference grid
+/// (`[column, row]`, cell centres at integers); a cell expected nowhere (`None`) matches nothing. With a
+/// radius that covers the grid this is [`mutual_nearest_neighbours`].
+///
+/// Stage 2 searches every other reference of the sequence around the same expected positions, so what
+/// depends only on the live grid and the windows is prepared once, in [`WindowedSearch::new`]: the tiles,
+/// their cells' windows and their live descriptors as matrices. [`WindowedSearch::matches`] then gathers
+/// the reference cells of each tile's union, multiplies, and reads each cell's own window of the product.
+pub struct WindowedSearch {
+    live_cells: usize,
+    reference_cols: usize,
+    tiles: Vec<Tile>,
+}
+
+/// Live cells searched together and the union of their windows.
+struct Tile {
+    /// Live cell indices, ascending, with their windows.
+    cells: Vec<(usize, Window)>,
+    union: Window,
+    /// Their descriptors, one row per cell.
+    live: DMatrix<f32>,
+}
+
+impl WindowedSearch {
+    /// Prepares the search of `a`'s cells around `expected` (one per cell) in references laid out as `a`.
+    pub fn new(a: &DescriptorGrid, expected: &[Option<[f64; 2]>], radius: usize) -> Self {
+        assert_eq!(expected.len(), a.len(), "one expected position per live cell");
+        let windows: Vec<Option<Window>> =
+            expected.iter().map(|e| e.and_then(|p| Window::around(p, radius, a.rows(), a.cols()))).collect();
+        let mut tiles = Vec::new();
+        for tile_row in (0..a.rows()).step_by(TILE.0) {
+            for tile_col in (0..a.cols()).step_by(TILE.1) {
+                let cells: Vec<(usize, Window)> = (tile_row..(tile_row + TILE.0).min(a.rows()))
+                    .flat_map(|r| (tile_col..(tile_col + TILE.1).min(a.cols())).map(move |c| r * a.cols() + c))
+                    .filter_map(|i| windows[i].map(|w| (i, w)))
+                    .collect();
+                let Some(union) = cells.iter().map(|&(_, w)| w).reduce(Window::union) else { continue };
+                let descriptors: Vec<f32> = cells.iter().flat_map(|&(i, _)| a.cell(i).iter().copied()).collect();
+                let live = DMatrix::from_row_slice(cells.len(), a.dim(), &descriptors);
+                tiles.push(Tile { cells, union, live });
             }
         }
+        Self { live_cells: a.len(), reference_cols: a.cols(), tiles }
     }
-    best.mutual()
+
+    /// The mutual nearest neighbours `(live cell, reference cell)` with reference `b`, in live order;
+    /// `b` must have the live grid's layout.
+    pub fn matches(&self, b: &DescriptorGrid) -> Vec<(usize, usize)> {
+        assert_eq!((b.len(), b.cols()), (self.live_cells, self.reference_cols), "the live grid's layout");
+        let d = b.dim();
+        let mut best = Best::new(self.live_cells, b.len());
+        let (mut gathered, mut sim, mut by_target) = (Vec::new(), Vec::new(), Vec::new());
+        for tile in &self.tiles {
+            let union = tile.union;
+            let width = union.cols.1 - union.cols.0 + 1;
+            // The union's rows are runs of consecutive reference cells.
+            gathered.clear();
+            for row in union.rows.0..=union.rows.1 {
+                let first = row * b.cols() + union.cols.0;
+                gathered.extend_from_slice(&b.as_slice()[first * d..(first + width) * d]);
+            }
+            let (cells, targets) = (tile.cells.len(), gathered.len() / d);
+            // Row-major cells × targets (row k: cell k against the union, row-major in it), written through
+            // a strided view so that each cell's window is read as contiguous runs.
+            sim.resize(cells * targets, 0.0);
+            DMatrixViewMut::from_slice_with_strides_mut(&mut sim, cells, targets, targets, 1).gemm(
+                1.0,
+                &tile.live,
+                &DMatrixView::from_slice(&gathered, d, targets),
+                0.0,
+            );
+            // Per union cell, the tile cell it is nearest, among those whose window holds it.
+            by_target.clear();
+            by_target.resize(targets, (usize::MAX, f32::NEG_INFINITY));
+            for (k, (&(i, window), row)) in tile.cells.iter().zip(sim.chunks_exact(targets)).enumerate() {
+                let mut nearest = (usize::MAX, f32::NEG_INFINITY);
+                for r in window.rows.0..=window.rows.1 {
+                    let first = (r - union.rows.0) * width + window.cols.0 - union.cols.0;
+                    let run = first..first + window.cols.1 - window.cols.0 + 1;
+                    // Strictly greater: ties keep the lower index on both sides.
+                    for ((t, &v), mine) in row[run.clone()].iter().enumerate().zip(&mut by_target[run.clone()]) {
+                        if v > nearest.1 {
+                            nearest = (run.start + t, v);
+                        }
+                        if v > mine.1 {
+                            *mine = (k, v);
+                        }
+                    }
+                }
+                let t = nearest.0;
+                best.in_b[i] = ((union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width, nearest.1);
+            }
+            for (t, &(k, v)) in by_target.iter().enumerate().filter(|(_, (k, _))| *k != usize::MAX) {
+                let j = (union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width;
+                best.offer_in_a(j, tile.cells[k].0, v);
+            }
+        }
+        best.mutual()
+    }
+}
+
+/// The first largest entry of every row and of every column of the row-major `rows × cols` matrix `sim`
+/// (finite entries), as `(position, value)`; "first" gives ties to the lower index, as [`better`] does.
+/// The loops are selects without branches, so that the compiler turns them into vector instructions.
+fn maxima(sim: &[f32], rows: usize, cols: usize) -> (Vec<Partner>, Vec<Partner>) {
+    const LANES: usize = 16;
+    let larger = |m: f32, v: f32| if v > m { v } else { m };
+    let (mut col_value, mut col_row) = (vec![f32::NEG_INFINITY; cols], vec![0u32; cols]);
+    let mut by_row = vec![(0, f32::NEG_INFINITY); rows];
+    // Rows last to first, replacing on ties: each column ends with its first largest row.
+    for (r, row) in sim.chunks_exact(cols).enumerate().rev() {
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        let chunks = row.chunks_exact(LANES);
+        let tail = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, larger);
+        for chunk in chunks {
+            for (m, &v) in lanes.iter_mut().zip(chunk) {
+                *m = larger(*m, v);
+            }
+        }
+        let max = lanes.into_iter().fold(tail, larger);
+        by_row[r] = (row.iter().position(|&v| v == max).unwrap_or(0), max);
+        let r = u32::try_from(r).expect("fewer than 2³² rows");
+        for ((m, at), &v) in col_value.iter_mut().zip(&mut col_row).zip(row) {
+            let take = v >= *m;
+            *m = if take { v } else { *m };
+            *at = if take { r } else { *at };
+        }
+    }
+    (by_row, col_row.into_iter().map(|r| r as usize).zip(col_value).collect())
 }
 
 /// Inclusive row and column ranges of a grid.
@@ -118,37 +206,35 @@ struct Window {
 }
 
 impl Window {
-    /// The cells within `radius` of the cell nearest `p` (`[column, row]`), clamped to `grid`; `None` when
+    /// The cells within `radius` of the cell nearest `p` (`[column, row]`), clamped to a `rows × cols` grid; `None` when
     /// that window lies wholly outside it.
-    fn around(p: [f64; 2], radius: usize, grid: &DescriptorGrid) -> Option<Self> {
+    fn around(p: [f64; 2], radius: usize, rows: usize, cols: usize) -> Option<Self> {
         let span = |centre: f64, len: usize| -> Option<(usize, usize)> {
             let (c, r, last) = (centre.round(), radius as f64, len as f64 - 1.0);
             (centre.is_finite() && c + r >= 0.0 && c - r <= last)
                 .then(|| ((c - r).max(0.0) as usize, (c + r).min(last) as usize))
         };
-        Some(Self { cols: span(p[0], grid.cols())?, rows: span(p[1], grid.rows())? })
+        Some(Self { cols: span(p[0], cols)?, rows: span(p[1], rows)? })
     }
 
     fn union(self, other: Self) -> Self {
         let hull = |a: (usize, usize), b: (usize, usize)| (a.0.min(b.0), a.1.max(b.1));
         Self { rows: hull(self.rows, other.rows), cols: hull(self.cols, other.cols) }
     }
-
-    /// Row-major cell indices of the window in a grid of `cols` columns.
-    fn cells(self, cols: usize) -> impl Iterator<Item = usize> {
-        (self.rows.0..=self.rows.1).flat_map(move |r| (self.cols.0..=self.cols.1).map(move |c| r * cols + c))
-    }
 }
 
+/// A cell's best partner so far: its index on the other side and their similarity.
+type Partner = (usize, f32);
+
 /// Whether partner `index` at similarity `v` beats `best`: higher, or as high with a lower index.
-fn better(best: (usize, f32), index: usize, v: f32) -> bool {
+fn better(best: Partner, index: usize, v: f32) -> bool {
     v > best.1 || (v == best.1 && index < best.0)
 }
 
 /// The best partner found so far of every cell on both sides.
 struct Best {
-    in_b: Vec<(usize, f32)>,
-    in_a: Vec<(usize, f32)>,
+    in_b: Vec<Partner>,
+    in_a: Vec<Partner>,
 }
 
 impl Best {
@@ -156,9 +242,8 @@ impl Best {
         Self { in_b: vec![(usize::MAX, f32::NEG_INFINITY); n], in_a: vec![(usize::MAX, f32::NEG_INFINITY); m] }
     }
 
-    /// Records the similarity `v` of `a` cell `i` and `b` cell `j`.
-    fn offer(&mut self, i: usize, j: usize, v: f32) {
-        self.offer_in_b(i, j, v);
+    /// Records that `a` cell `i` is `b` cell `j`'s best partner among some cells, at similarity `v`.
+    fn offer_in_a(&mut self, j: usize, i: usize, v: f32) {
         if better(self.in_a[j], i, v) {
             self.in_a[j] = (i, v);
         }
@@ -248,6 +333,35 @@ mod tests {
     }
 
     #[test]
+    fn the_windowed_search_agrees_with_pairwise_dot_products_inside_each_window() {
+        let (a, b) = (random_grid(30, 40, 16, 21), random_grid(30, 40, 16, 22));
+        let radius = 3;
+        // Expected positions scattered over and past the grid, some cells expected nowhere.
+        let expected: Vec<Option<[f64; 2]>> = (0..a.len())
+            .map(|i| (i % 11 != 0).then(|| [((i * 7) % 47) as f64 - 3.6, ((i * 13) % 37) as f64 - 2.4]))
+            .collect();
+        let near = |i: usize, j: usize| {
+            expected[i].is_some_and(|[c, r]| {
+                let (jr, jc) = ((j / 40) as f64, (j % 40) as f64);
+                (jr - r.round()).abs() <= radius as f64 && (jc - c.round()).abs() <= radius as f64
+            })
+        };
+        let dot = |i: usize, j: usize| a.cell(i).iter().zip(b.cell(j)).map(|(x, y)| x * y).sum::<f32>();
+        let best = |candidates: Vec<(usize, f32)>| {
+            candidates.into_iter().max_by(|p, q| p.1.total_cmp(&q.1).then(q.0.cmp(&p.0))).map(|(k, _)| k)
+        };
+        let truth: Vec<(usize, usize)> = (0..a.len())
+            .filter_map(|i| {
+                let j = best((0..b.len()).filter(|&j| near(i, j)).map(|j| (j, dot(i, j))).collect())?;
+                let back = best((0..a.len()).filter(|&k| near(k, j)).map(|k| (k, dot(k, j))).collect());
+                (back == Some(i)).then_some((i, j))
+            })
+            .collect();
+        assert!(truth.len() > 100, "{}", truth.len());
+        assert_eq!(WindowedSearch::new(&a, &expected, radius).matches(&b), truth);
+    }
+
+    #[test]
     fn the_full_search_agrees_with_pairwise_dot_products_whatever_the_shapes() {
         // 7 × 43 = 301 reference cells: the last thread's share is a single column; 1 × 1 and 1 × 5 grids.
         for (a, b) in [((7, 43), (7, 43)), ((1, 1), (1, 1)), ((1, 5), (7, 43)), ((30, 40), (30, 40))] {
@@ -258,11 +372,12 @@ mod tests {
 
     #[test]
     fn a_window_covering_the_grid_is_the_full_search() {
-        for (rows, cols, seed) in [(12, 17, 1), (30, 40, 2), (3, 4, 3)] {
+        // 1 × 5 and 2 × 3: tiles of at most five cells, which nalgebra multiplies by its path for thin products.
+        for (rows, cols, seed) in [(12, 17, 1), (30, 40, 2), (3, 4, 3), (1, 5, 4), (2, 3, 5)] {
             let (a, b) = (random_grid(rows, cols, 32, seed), random_grid(rows, cols, 32, seed + 10));
             let full = mutual_nearest_neighbours(&a, &b);
             assert!(!full.is_empty());
-            assert_eq!(windowed_mutual_nearest_neighbours(&a, &b, &identity(&a), rows.max(cols)), full);
+            assert_eq!(WindowedSearch::new(&a, &identity(&a), rows.max(cols)).matches(&b), full);
         }
     }
 
@@ -273,7 +388,7 @@ mod tests {
         // Expected where the shift puts them, with a window of one cell: every overlapping cell matches.
         let expected: Vec<Option<[f64; 2]>> =
             (0..a.len()).map(|i| Some([(i % 40) as f64 - 3.0 + 0.4, (i / 40) as f64 + 2.0 - 0.3])).collect();
-        let found = windowed_mutual_nearest_neighbours(&a, &b, &expected, 1);
+        let found = WindowedSearch::new(&a, &expected, 1).matches(&b);
         let truth: Vec<(usize, usize)> = (0..a.len())
             .filter_map(|i| {
                 let (r, c) = ((i / 40) as isize + 2, (i % 40) as isize - 3);
@@ -285,12 +400,12 @@ mod tests {
         let full = mutual_nearest_neighbours(&a, &b);
         assert!(truth.iter().all(|pair| full.contains(pair)));
         // A window that misses the true partner cannot match it; a cell expected nowhere matches nothing.
-        let found = windowed_mutual_nearest_neighbours(&a, &b, &identity(&a), 1);
+        let found = WindowedSearch::new(&a, &identity(&a), 1).matches(&b);
         assert!(found.iter().all(|&(i, j)| !truth.contains(&(i, j))), "{found:?}");
         let mut nowhere = expected.clone();
         nowhere[45] = None;
         nowhere[46] = Some([500.0, 2.0]);
-        let found = windowed_mutual_nearest_neighbours(&a, &b, &nowhere, 1);
+        let found = WindowedSearch::new(&a, &nowhere, 1).matches(&b);
         assert!(found.iter().all(|&(i, _)| i != 45 && i != 46));
         assert_eq!(found.len(), truth.len() - 2);
     }
