@@ -9,34 +9,64 @@ use rayon::prelude::*;
 
 /// Convolves rows then columns with the same odd-length symmetric `kernel`, clamping at the border.
 pub fn convolve_separable<T: Pixel>(img: &Image<T>, kernel: &[f32]) -> Image<T> {
+    convolve_separable_every(img, kernel, 1)
+}
+
+/// [`convolve_separable`], keeping only every `step`-th pixel of every `step`-th row
+/// (`ceil(w / step) × ceil(h / step)`, pixel `(x, y)` from `(step x, step y)`): a pyramid level computes
+/// only the pixels it keeps, each exactly as the full convolution would.
+pub fn convolve_separable_every<T: Pixel>(img: &Image<T>, kernel: &[f32], step: usize) -> Image<T> {
+    assert!(step > 0, "a step of at least one pixel");
     let (w, h) = (img.width(), img.height());
+    let (out_w, out_h) = (w.div_ceil(step), h.div_ceil(step));
     if w == 0 || h == 0 {
-        return img.clone();
+        return Image::from_vec(out_w, out_h, Vec::new()).expect("empty");
     }
-    let r = (kernel.len() / 2) as isize;
-    let mut tmp = vec![T::zero(); w * h];
-    tmp.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-        let row = img.row(y);
-        for (x, o) in out.iter_mut().enumerate() {
-            let mut acc = T::zero();
-            for (k, &kv) in kernel.iter().enumerate() {
-                let xi = (x as isize + k as isize - r).clamp(0, w as isize - 1) as usize;
-                acc = acc.add_scaled(row[xi], kv);
-            }
-            *o = acc;
-        }
-    });
-    let mut out = vec![T::zero(); w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+    let r = kernel.len() / 2;
+    let mut tmp = vec![T::zero(); out_w * h];
+    tmp.par_chunks_mut(out_w).enumerate().for_each(|(y, out)| convolve_row(img.row(y), kernel, step, out));
+    let mut out = vec![T::zero(); out_w * out_h];
+    out.par_chunks_mut(out_w).enumerate().for_each(|(y, o)| {
         for (k, &kv) in kernel.iter().enumerate() {
-            let yi = (y as isize + k as isize - r).clamp(0, h as isize - 1) as usize;
-            let src = &tmp[yi * w..(yi + 1) * w];
+            let yi = (step * y + k).saturating_sub(r).min(h - 1);
+            let src = &tmp[yi * out_w..(yi + 1) * out_w];
             for (d, &s) in o.iter_mut().zip(src) {
                 *d = d.add_scaled(s, kv);
             }
         }
     });
-    Image::from_vec(w, h, out).expect("same size")
+    Image::from_vec(out_w, out_h, out).expect("same size")
+}
+
+/// One row of [`convolve_separable_every`]: `out[x]` is the kernel centred on `row[step x]`. Pixels whose
+/// taps all lie inside the row are summed tap by tap over the whole run (a loop the compiler vectorises),
+/// the few at the ends with clamped taps; both add the taps in kernel order, so the sums are identical.
+fn convolve_row<T: Pixel>(row: &[T], kernel: &[f32], step: usize, out: &mut [T]) {
+    let (w, r) = (row.len(), kernel.len() / 2);
+    let clamped = |x: usize| {
+        kernel
+            .iter()
+            .enumerate()
+            .fold(T::zero(), |acc, (k, &kv)| acc.add_scaled(row[(x + k).saturating_sub(r).min(w - 1)], kv))
+    };
+    // Outputs x with r ≤ step x and step x + r < w.
+    let first = r.div_ceil(step).min(out.len());
+    let end = if w > r { ((w - r - 1) / step + 1).clamp(first, out.len()) } else { first };
+    for (x, o) in out.iter_mut().enumerate().filter(|(x, _)| !(first..end).contains(x)) {
+        *o = clamped(step * x);
+    }
+    let inner = &mut out[first..end];
+    if inner.is_empty() {
+        return;
+    }
+    for (k, &kv) in kernel.iter().enumerate() {
+        let taps = &row[step * first + k - r..];
+        if step == 1 {
+            inner.iter_mut().zip(taps).for_each(|(o, &v)| *o = o.add_scaled(v, kv));
+        } else {
+            inner.iter_mut().zip(taps.iter().step_by(step)).for_each(|(o, &v)| *o = o.add_scaled(v, kv));
+        }
+    }
 }
 
 /// Mean over a `(2 radius + 1)²` window.
@@ -95,6 +125,34 @@ mod tests {
         let (gx, gy) = sobel(&ramp);
         assert!((gx.get(4, 3) - 0.1).abs() < 1e-6, "{}", gx.get(4, 3));
         assert!((gy.get(4, 3) + 0.05).abs() < 1e-6);
+    }
+
+    /// Rows then columns, every tap clamped, summed in kernel order: the definition the fast paths keep.
+    fn clamped_convolution(img: &GrayImage, kernel: &[f32]) -> GrayImage {
+        let (w, h, r) = (img.width() as isize, img.height() as isize, kernel.len() as isize / 2);
+        let tap = |i: isize, k: usize, len: isize| (i + k as isize - r).clamp(0, len - 1) as usize;
+        let rows = GrayImage::from_fn(img.width(), img.height(), |x, y| {
+            kernel.iter().enumerate().fold(0.0, |acc, (k, &kv)| acc + img.get(tap(x as isize, k, w), y) * kv)
+        });
+        GrayImage::from_fn(img.width(), img.height(), |x, y| {
+            kernel.iter().enumerate().fold(0.0, |acc, (k, &kv)| acc + rows.get(x, tap(y as isize, k, h)) * kv)
+        })
+    }
+
+    #[test]
+    fn the_convolution_and_its_subsampled_form_are_exactly_the_clamped_definition() {
+        let texture = |x: usize, y: usize| ((x * 37 + y * 91) % 23) as f32 / 23.0 + 0.01 * x as f32;
+        for (w, h) in [(1, 1), (2, 3), (4, 5), (7, 2), (9, 8), (64, 33), (65, 34)] {
+            let img = GrayImage::from_fn(w, h, texture);
+            for kernel in [gaussian_kernel(0.8), vec![1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0]] {
+                let full = clamped_convolution(&img, &kernel);
+                assert_eq!(convolve_separable(&img, &kernel).data(), full.data(), "{w}×{h}, {} taps", kernel.len());
+                let half = convolve_separable_every(&img, &kernel, 2);
+                assert_eq!((half.width(), half.height()), (w.div_ceil(2), h.div_ceil(2)));
+                let kept = GrayImage::from_fn(half.width(), half.height(), |x, y| full.get(2 * x, 2 * y));
+                assert_eq!(half.data(), kept.data(), "{w}×{h}, {} taps, every second pixel", kernel.len());
+            }
+        }
     }
 
     #[test]

@@ -4,17 +4,14 @@
 //! `l - 1` after a 5-tap binomial blur, so a point `p` at level `l - 1` is at `p / 2` at level `l` (with
 //! pixel centres at integer coordinates) and flow vectors halve exactly.
 
-use super::filter::convolve_separable;
+use super::filter::convolve_separable_every;
 use super::image::GrayImage;
 
 const BINOMIAL5: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
 
 /// Blurs with a 5-tap binomial kernel and keeps every second pixel (`ceil(w/2) × ceil(h/2)`).
 pub fn downsample2(img: &GrayImage) -> GrayImage {
-    let blurred = convolve_separable(img, &BINOMIAL5);
-    let w = img.width().div_ceil(2);
-    let h = img.height().div_ceil(2);
-    GrayImage::from_fn_par(w, h, |x, y| blurred.get(2 * x, 2 * y))
+    convolve_separable_every(img, &BINOMIAL5, 2)
 }
 
 /// Images of one frame at halving resolutions; level 0 is the input.
