@@ -124,7 +124,18 @@ async fn detects_stores_and_serves_results(backend: Backend) {
         assert_eq!((body["attention"]["rows"].as_u64(), body["attention"]["cols"].as_u64()), (Some(30), Some(40)));
         assert!(body["sequence"].as_array().unwrap().len() <= 5);
         assert_eq!(body["models"].as_array().unwrap().len(), 2);
-        for stage in ["pairing", "descriptors", "attention", "alignment", "warp", "detector", "postprocess", "store"] {
+        for stage in [
+            "pairing",
+            "decode",
+            "descriptors",
+            "attention",
+            "alignment",
+            "warp",
+            "detector",
+            "postprocess",
+            "encode",
+            "store",
+        ] {
             assert!(stage_names(&body).iter().any(|s| s == stage), "no {stage} timing in {:?}", stage_names(&body));
         }
         let (iou, inter) = iou(&mask, &ground_truth(frame));

@@ -24,8 +24,9 @@ pub struct StageSwitches {
 /// Wall time of one stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct StageTiming {
-    /// Stage name: pairing, load, decode, decode_reference, reference_descriptors, descriptors, attention,
-    /// alignment, warp, detector, postprocess, store, total.
+    /// Stage name: pairing, load, decode (the live and the reference frame, side by side),
+    /// reference_descriptors, descriptors, attention, alignment, warp, detector, postprocess, encode (the
+    /// mask and probability PNGs), store, total.
     pub stage: String,
     /// Milliseconds.
     pub ms: f64,

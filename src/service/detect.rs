@@ -177,8 +177,11 @@ impl Service {
                     cpu_models.detector.as_ref().expect("checked above"),
                 );
                 let mut timings = timings;
-                let (checked, live) = timings.time("decode", || decode_image(&image, &limits))?;
-                let (_, reference) = timings.time("decode_reference", || decode_image(&reference_bytes, &limits))?;
+                // The two frames are decoded side by side: each decoder runs on one core.
+                let (live, reference) = timings.time("decode", || {
+                    rayon::join(|| decode_image(&image, &limits), || decode_image(&reference_bytes, &limits))
+                });
+                let ((checked, live), (_, reference)) = (live?, reference?);
                 let internal = |e: String| Error::internal(anyhow::anyhow!(e));
                 let sequence = timings.time("reference_descriptors", || {
                     sequence_blobs
@@ -204,16 +207,19 @@ impl Service {
                     .map_err(internal)?;
                 let size = (checked.width as usize, checked.height as usize);
                 let detected = detect(detector, &prepared, size, &settings, &mut timings).map_err(internal)?;
-                let mask_bytes = mask_png(&detected.mask)?;
-                let probability_bytes = unit_png(&detected.confidence)?;
-                Ok((checked, detected, mask_bytes, probability_bytes, timings))
+                let (mask_bytes, probability_bytes) = timings
+                    .time("encode", || rayon::join(|| mask_png(&detected.mask), || unit_png(&detected.confidence)));
+                Ok((checked, detected, mask_bytes?, probability_bytes?, timings))
             })
             .await?;
 
         let store_start = Instant::now();
-        let live_key = blobs.put_image(input.image).await.map_err(Error::Internal)?;
-        let mask_key = blobs.put_image(mask_bytes.clone()).await.map_err(Error::Internal)?;
-        let probability_key = blobs.put_image(probability_bytes.clone()).await.map_err(Error::Internal)?;
+        let (live_key, mask_key, probability_key) = tokio::try_join!(
+            blobs.put_image(input.image),
+            blobs.put_image(mask_bytes.clone()),
+            blobs.put_image(probability_bytes.clone())
+        )
+        .map_err(Error::Internal)?;
         let frame_confidence = detected.regions.iter().map(|r| r.confidence).fold(0.0, f64::max);
         let mut timings = timings;
         let mut detection = Detection {
