@@ -161,30 +161,63 @@ impl<T: Copy> Image<T> {
     }
 }
 
+/// Where a bilinear sample reads along one axis: the two neighbouring pixels and the fraction towards the
+/// second, for a coordinate clamped to `[0, len − 1]`.
+#[derive(Debug, Clone, Copy)]
+struct Taps {
+    first: usize,
+    second: usize,
+    fraction: f32,
+}
+
+impl Taps {
+    #[inline]
+    fn at(coordinate: f32, len: usize) -> Self {
+        let c = coordinate.clamp(0.0, (len - 1) as f32);
+        // Truncation is the floor of the clamped, non-negative coordinate (and 0 for NaN, as before); unlike
+        // `f32::floor` it needs no call into libm on the baseline x86-64 target (2 % of a detection's CPU).
+        let first = c as usize;
+        Self { first, second: (first + 1).min(len - 1), fraction: c - first as f32 }
+    }
+}
+
 impl<T: Pixel> Image<T> {
     /// Bilinear sample at the continuous point `(x, y)`, clamping to the border (never fails).
     #[inline]
     pub fn sample_clamped(&self, x: f32, y: f32) -> T {
-        let xm = (self.width - 1) as f32;
-        let ym = (self.height - 1) as f32;
-        let x = x.clamp(0.0, xm);
-        let y = y.clamp(0.0, ym);
-        // Truncation is the floor of the clamped, non-negative coordinates (and 0 for NaN, as before); unlike
-        // `f32::floor` it needs no call into libm on the baseline x86-64 target (2 % of a detection's CPU).
-        let x0 = x as usize;
-        let y0 = y as usize;
-        let fx = x - x0 as f32;
-        let fy = y - y0 as f32;
-        let x1 = (x0 + 1).min(self.width - 1);
-        let y1 = (y0 + 1).min(self.height - 1);
-        let r0 = y0 * self.width;
-        let r1 = y1 * self.width;
+        self.sample_taps(Taps::at(x, self.width), Taps::at(y, self.height))
+    }
+
+    #[inline]
+    fn sample_taps(&self, x: Taps, y: Taps) -> T {
+        let (fx, fy) = (x.fraction, y.fraction);
+        let (r0, r1) = (y.first * self.width, y.second * self.width);
         let d = &self.data;
         T::zero()
-            .add_scaled(d[r0 + x0], (1.0 - fx) * (1.0 - fy))
-            .add_scaled(d[r0 + x1], fx * (1.0 - fy))
-            .add_scaled(d[r1 + x0], (1.0 - fx) * fy)
-            .add_scaled(d[r1 + x1], fx * fy)
+            .add_scaled(d[r0 + x.first], (1.0 - fx) * (1.0 - fy))
+            .add_scaled(d[r0 + x.second], fx * (1.0 - fy))
+            .add_scaled(d[r1 + x.first], (1.0 - fx) * fy)
+            .add_scaled(d[r1 + x.second], fx * fy)
+    }
+
+    /// The image of [`Image::sample_clamped`] at every `(xs[i], ys[j])` (`xs.len() × ys.len()`, rows in
+    /// parallel): each axis's neighbours and fractions are found once per column and once per row instead
+    /// of once per pixel, which is what resizing and flow upsampling need.
+    pub fn sample_grid(&self, xs: &[f32], ys: &[f32]) -> Self
+    where
+        T: Default,
+    {
+        let columns: Vec<Taps> = xs.iter().map(|&x| Taps::at(x, self.width)).collect();
+        let rows: Vec<Taps> = ys.iter().map(|&y| Taps::at(y, self.height)).collect();
+        let mut data = vec![T::default(); xs.len() * ys.len()];
+        if !xs.is_empty() {
+            data.par_chunks_mut(xs.len()).zip(&rows).for_each(|(out, &y)| {
+                for (o, &x) in out.iter_mut().zip(&columns) {
+                    *o = self.sample_taps(x, y);
+                }
+            });
+        }
+        Self { width: xs.len(), height: ys.len(), data }
     }
 
     /// Bilinear sample at `(x, y)`, or `None` when the point is outside the footprint (see [`Image::contains`]).
@@ -250,6 +283,23 @@ mod tests {
         assert!((v - (4.5 + 10.5)).abs() < 1e-5);
         assert!(img.sample(-0.6, 1.0).is_none());
         assert_eq!(img.sample_clamped(-3.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn sampling_a_grid_is_sampling_each_of_its_points() {
+        let img = RgbImage::from_fn(7, 5, |x, y| [x as f32 * 0.3, (x * y) as f32 * 0.1, ((x + 2 * y) % 3) as f32]);
+        let xs = [-1.0, 0.0, 0.25, 2.5, 5.99, 6.0, 9.0, f32::NAN];
+        let ys = [-0.5, 1.75, 3.0, 4.0, 4.5];
+        let grid = img.sample_grid(&xs, &ys);
+        assert_eq!((grid.width(), grid.height()), (xs.len(), ys.len()));
+        for (j, &y) in ys.iter().enumerate() {
+            for (i, &x) in xs.iter().enumerate() {
+                // Bit for bit (a NaN coordinate gives NaN either way).
+                let bits = |p: [f32; 3]| p.map(f32::to_bits);
+                assert_eq!(bits(grid.get(i, j)), bits(img.sample_clamped(x, y)), "at ({x}, {y})");
+            }
+        }
+        assert_eq!(img.sample_grid(&[], &ys).data().len(), 0);
     }
 
     #[test]

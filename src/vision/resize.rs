@@ -17,7 +17,9 @@ pub fn resize_bilinear<T: Pixel + Default>(img: &Image<T>, width: usize, height:
     }
     let sx = img.width() as f32 / width as f32;
     let sy = img.height() as f32 / height as f32;
-    Image::from_fn_par(width, height, |x, y| img.sample_clamped(source_coordinate(x, sx), source_coordinate(y, sy)))
+    let xs: Vec<f32> = (0..width).map(|x| source_coordinate(x, sx)).collect();
+    let ys: Vec<f32> = (0..height).map(|y| source_coordinate(y, sy)).collect();
+    img.sample_grid(&xs, &ys)
 }
 
 /// Nearest-neighbour resize to `width × height` (for masks and labels).

@@ -96,14 +96,10 @@ impl Default for DisParams {
 
 /// Flow `f` at level `l + 1` to level `l` of size `w × h`: `2 f(x / 2)`.
 fn upsample(flow: &FlowField, w: usize, h: usize, factor: f32) -> FlowField {
-    let mut out = vec![[0.0f32; 2]; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let f = flow.sample_clamped(x as f32 / factor, y as f32 / factor);
-            *o = [f[0] * factor, f[1] * factor];
-        }
-    });
-    Image::from_vec(w, h, out).expect("same size")
+    let at = |n: usize| (0..n).map(|i| i as f32 / factor).collect::<Vec<f32>>();
+    let mut out = flow.sample_grid(&at(w), &at(h));
+    out.data_mut().par_iter_mut().for_each(|f| *f = [f[0] * factor, f[1] * factor]);
+    out
 }
 
 /// `flow` resampled to `width × height` (pixel centres aligned, as [`resize_bilinear`] resizes the frames
