@@ -47,7 +47,17 @@ pub trait Model: Sized {
         let e = self.error(c);
         if e.is_finite() { e * e } else { f64::INFINITY }
     }
+    /// [`Model::squared_error`] of every match into `out` (as long as `matches`): a model whose error is a
+    /// few products and quotients overrides it with a loop the compiler vectorises.
+    fn squared_errors(&self, matches: &[Correspondence], out: &mut [f64]) {
+        for (o, c) in out.iter_mut().zip(matches) {
+            *o = self.squared_error(c);
+        }
+    }
 }
+
+/// Matches whose squared errors [`score`] computes at a time, on the stack.
+const SCORE_BLOCK: usize = 64;
 
 /// RANSAC settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,9 +110,12 @@ fn required_iterations(inlier_ratio: f64, s: usize, confidence: f64) -> usize {
 /// nothing; [`inlier_mask`] gives the inliers of the one model that is returned.
 fn score<M: Model>(model: &M, matches: &[Correspondence], t: f64) -> (usize, f64) {
     let t2 = t * t;
-    matches.iter().fold((0, 0.0), |(n, cost), c| {
-        let e2 = model.squared_error(c);
-        (n + usize::from(e2 < t2), cost + e2.min(t2))
+    let mut errors = [0.0; SCORE_BLOCK];
+    matches.chunks(SCORE_BLOCK).fold((0, 0.0), |sofar, block| {
+        let errors = &mut errors[..block.len()];
+        model.squared_errors(block, errors);
+        // Summed match by match, in order: the cost does not depend on the block size.
+        errors.iter().fold(sofar, |(n, cost), &e2| (n + usize::from(e2 < t2), cost + e2.min(t2)))
     })
 }
 
