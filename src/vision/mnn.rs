@@ -10,10 +10,11 @@
 //!   so the vector units stay busy) and the products outside a cell's own window are ignored, so the result
 //!   does not depend on the tiling. A 6-cell window computes about a quarter of the products.
 //!
-//! Ties go to the lower index on both sides, as a plain argmax would. Both forms take the row and column
-//! maxima of each product block in one pass over it, not by offering every product to both sides: that
-//! halved the time spent after the GEMM (the windowed search of one reference 2.3–2.8 → 1.6–1.9 ms, the
-//! full search 5.7–7.1 → 4.9–5.9 ms on one core, `examples` probe of benches/pipeline.rs's frames).
+//! Ties go to the lower index on both sides, as a plain argmax would. After its GEMM, each form finds the
+//! best partners of both sides in one pass over the products it needs (the whole block, or each cell's
+//! window as contiguous runs) instead of offering every product to both sides' running best; that halved
+//! the time spent after the GEMM (one reference on one core, `benches/pipeline.rs`'s frames: windowed
+//! 2.3–2.8 → 1.6–2.1 ms, full 5.7–7.2 → 4.9–6.6 ms).
 
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
 use rayon::prelude::*;
@@ -206,8 +207,8 @@ struct Window {
 }
 
 impl Window {
-    /// The cells within `radius` of the cell nearest `p` (`[column, row]`), clamped to a `rows × cols` grid; `None` when
-    /// that window lies wholly outside it.
+    /// The cells within `radius` of the cell nearest `p` (`[column, row]`), clamped to a `rows × cols` grid;
+    /// `None` when that window lies wholly outside it.
     fn around(p: [f64; 2], radius: usize, rows: usize, cols: usize) -> Option<Self> {
         let span = |centre: f64, len: usize| -> Option<(usize, usize)> {
             let (c, r, last) = (centre.round(), radius as f64, len as f64 - 1.0);
