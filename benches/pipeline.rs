@@ -26,7 +26,7 @@ use changedet::vision::regions::regions;
 use changedet::vision::uncertainty::{UncertaintyParams, align};
 use changedet::vision::warp::warp;
 use changedet::vision::{GrayImage, RgbImage};
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use rayon::prelude::*;
 
 fn frame(pose: Pose2, site: &Site) -> RgbImage {
@@ -66,7 +66,8 @@ fn bench(c: &mut Criterion) {
     let alignment =
         align(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default(), &UncertaintyParams::default()).unwrap();
     let prepared =
-        prepare(descriptor, None, &live, &references[10], &grids, &settings, &mut Timings::default()).unwrap();
+        prepare(descriptor, None, live.clone(), references[10].clone(), &grids, &settings, &mut Timings::default())
+            .unwrap();
 
     let mut group = c.benchmark_group("pipeline_640x480");
     group.sample_size(10);
@@ -111,12 +112,17 @@ fn bench(c: &mut Criterion) {
             regions(&confidence, 0.5, 16)
         })
     });
+    // The service hands over its decoded frames; the copies made here for each run are not timed.
     group.bench_function("stages_1_to_4", |b| {
-        b.iter(|| {
-            let mut t = Timings::default();
-            let p = prepare(descriptor, None, &live, &references[10], &grids, &settings, &mut t).unwrap();
-            detect(detector, &p, (640, 480), &settings, &mut t).unwrap()
-        })
+        b.iter_batched(
+            || (live.clone(), references[10].clone()),
+            |(live, reference)| {
+                let mut t = Timings::default();
+                let p = prepare(descriptor, None, live, reference, &grids, &settings, &mut t).unwrap();
+                detect(detector, &p, (640, 480), &settings, &mut t).unwrap()
+            },
+            BatchSize::LargeInput,
+        )
     });
     group.finish();
 }

@@ -104,14 +104,16 @@ impl Timings {
 pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     descriptor: &PatchDescriptor,
     aligner: Option<&Aligner>,
-    live: &RgbImage,
-    reference: &RgbImage,
+    live: RgbImage,
+    reference: RgbImage,
     sequence: &[G],
     settings: &Settings,
     timings: &mut Timings,
 ) -> Result<Prepared, String> {
     let (w, h) = descriptor.input_size();
-    let (live, reference) = (resize_bilinear(live, w, h), resize_bilinear(reference, w, h));
+    // Taken by value: frames already at the working size (a robot's 640×480) are used without a copy.
+    let working = |img: RgbImage| if (img.width(), img.height()) == (w, h) { img } else { resize_bilinear(&img, w, h) };
+    let (live, reference) = (working(live), working(reference));
     let live_grid = timings.time("descriptors", || descriptor.describe(&live))?;
     let params = settings.attention;
     let attending = settings.stages.attention && settings.polarity != Polarity::None;
@@ -146,14 +148,13 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
                 }
             }
         })?;
+        // Black where the correspondence leaves the reference: `warp` leaves those pixels at zero.
         let warped = timings.time("warp", || warp(&reference, &flow)).map_err(|e| e.to_string())?;
-        let image =
-            RgbImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { warped.image.get(x, y) } else { [0.0; 3] });
         // A correspondence that leaves the reference is never reliable, whatever the aligner says (DIS
         // already says so; a learned aligner need not).
         let uncertainty = uncertainty
             .map(|u| GrayImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { u.get(x, y) } else { 1.0 }));
-        (image, uncertainty)
+        (warped.image, uncertainty)
     } else {
         (reference, None)
     };
@@ -215,8 +216,8 @@ mod tests {
         let prepared = prepare(
             descriptor,
             models.aligner.as_ref(),
-            &frame,
-            &frame,
+            frame.clone(),
+            frame.clone(),
             &[] as &[DescriptorGrid],
             &settings,
             &mut timings,
@@ -257,7 +258,8 @@ mod tests {
                 attention: AttentionParams::default(),
             };
             let none: &[DescriptorGrid] = &[];
-            prepare(descriptor, None, &live, &reference, none, &settings, &mut Timings::default()).unwrap()
+            prepare(descriptor, None, live.clone(), reference.clone(), none, &settings, &mut Timings::default())
+                .unwrap()
         };
         let (with, without) = (run(true, true), run(true, false));
         assert!(with.uncertainty.is_some());

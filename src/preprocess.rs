@@ -213,8 +213,8 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
             let prepared = prepare(
                 descriptor,
                 models.aligner.as_ref(),
-                &live,
-                &reference,
+                live,
+                reference,
                 &sequence,
                 &settings,
                 &mut Timings::default(),

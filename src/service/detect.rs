@@ -203,7 +203,7 @@ impl Service {
                         .collect::<Result<Vec<_>>>()
                 })?;
                 let aligner = cpu_models.aligner.as_ref();
-                let prepared = prepare(descriptor, aligner, &live, &reference, &sequence, &settings, &mut timings)
+                let prepared = prepare(descriptor, aligner, live, reference, &sequence, &settings, &mut timings)
                     .map_err(internal)?;
                 let size = (checked.width as usize, checked.height as usize);
                 let detected = detect(detector, &prepared, size, &settings, &mut timings).map_err(internal)?;
