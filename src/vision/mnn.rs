@@ -130,6 +130,8 @@ impl WindowedSearch {
                 gathered.extend_from_slice(&b.as_slice()[first * d..(first + width) * d]);
             }
             let (cells, targets) = (tile.cells.len(), gathered.len() / d);
+            // Union position t (row-major in the union) as a reference cell.
+            let reference_cell = |t: usize| (union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width;
             // Row-major cells × targets (row k: cell k against the union, row-major in it), written through
             // a strided view so that each cell's window is read as contiguous runs.
             sim.resize(cells * targets, 0.0);
@@ -157,12 +159,10 @@ impl WindowedSearch {
                         }
                     }
                 }
-                let t = nearest.0;
-                best.in_b[i] = ((union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width, nearest.1);
+                best.in_b[i] = (reference_cell(nearest.0), nearest.1);
             }
             for (t, &(k, v)) in by_target.iter().enumerate().filter(|(_, (k, _))| *k != usize::MAX) {
-                let j = (union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width;
-                best.offer_in_a(j, tile.cells[k].0, v);
+                best.offer_in_a(reference_cell(t), tile.cells[k].0, v);
             }
         }
         best.mutual()

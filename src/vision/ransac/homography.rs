@@ -131,13 +131,18 @@ pub fn transfer_error(h: &Homography, c: &Correspondence) -> f64 {
     squared_transfer_error(h, c).sqrt()
 }
 
-/// Its square, without the root: what RANSAC's scoring loop compares with the squared threshold.
+/// Its square, without the root: what RANSAC's scoring loop compares with the squared threshold. The
+/// operations of [`Homography::apply`] in the same order (so the same values), with the point at infinity
+/// chosen by a select instead of a branch, so that the scoring loop computes two matches per vector
+/// instruction (which halved the divisions' share of RANSAC).
 #[inline]
 fn squared_transfer_error(h: &Homography, c: &Correspondence) -> f64 {
-    match h.apply(c.from) {
-        Some(p) => (p[0] - c.to[0]).powi(2) + (p[1] - c.to[1]).powi(2),
-        None => f64::INFINITY,
-    }
+    let (m, [x, y]) = (&h.0, c.from);
+    let w = m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)];
+    let px = (m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)]) / w;
+    let py = (m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)]) / w;
+    let e2 = (px - c.to[0]).powi(2) + (py - c.to[1]).powi(2);
+    if w.abs() < 1e-12 { f64::INFINITY } else { e2 }
 }
 
 /// Symmetric transfer error: the mean of the forward error and the backward error `|H⁻¹ · to − from|`.
@@ -188,22 +193,6 @@ impl Model for Homography {
     #[inline]
     fn squared_error(&self, c: &Correspondence) -> f64 {
         squared_transfer_error(self, c)
-    }
-
-    /// [`squared_transfer_error`] without a branch per match (the same operations in the same order, so
-    /// the same values): two matches per vector instruction, which halves the divisions' share of RANSAC.
-    fn squared_errors(&self, matches: &[Correspondence], out: &mut [f64]) {
-        let m = &self.0;
-        let ([h00, h01, h02], [h10, h11, h12], [h20, h21, h22]) =
-            ([m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]);
-        for (o, c) in out.iter_mut().zip(matches) {
-            let [x, y] = c.from;
-            let w = h20 * x + h21 * y + h22;
-            let px = (h00 * x + h01 * y + h02) / w;
-            let py = (h10 * x + h11 * y + h12) / w;
-            let e2 = (px - c.to[0]).powi(2) + (py - c.to[1]).powi(2);
-            *o = if w.abs() < 1e-12 { f64::INFINITY } else { e2 };
-        }
     }
 }
 

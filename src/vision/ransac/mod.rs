@@ -47,17 +47,7 @@ pub trait Model: Sized {
         let e = self.error(c);
         if e.is_finite() { e * e } else { f64::INFINITY }
     }
-    /// [`Model::squared_error`] of every match into `out` (as long as `matches`): a model whose error is a
-    /// few products and quotients overrides it with a loop the compiler vectorises.
-    fn squared_errors(&self, matches: &[Correspondence], out: &mut [f64]) {
-        for (o, c) in out.iter_mut().zip(matches) {
-            *o = self.squared_error(c);
-        }
-    }
 }
-
-/// Matches whose squared errors [`score`] computes at a time, on the stack.
-const SCORE_BLOCK: usize = 64;
 
 /// RANSAC settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -106,15 +96,19 @@ fn required_iterations(inlier_ratio: f64, s: usize, confidence: f64) -> usize {
     n.ceil().max(1.0) as usize
 }
 
+/// Matches whose squared errors [`score`] computes at a time, on the stack.
+const SCORE_BLOCK: usize = 64;
+
 /// Inlier count and MSAC cost of `model` on `matches`: the inner loop of the search, so it allocates
 /// nothing; [`inlier_mask`] gives the inliers of the one model that is returned.
 fn score<M: Model>(model: &M, matches: &[Correspondence], t: f64) -> (usize, f64) {
     let t2 = t * t;
     let mut errors = [0.0; SCORE_BLOCK];
     matches.chunks(SCORE_BLOCK).fold((0, 0.0), |sofar, block| {
+        // The errors of a block first, a loop without a carried sum that the compiler can vectorise
+        // (the homography's is); then summed match by match, in order: the cost does not depend on the block.
         let errors = &mut errors[..block.len()];
-        model.squared_errors(block, errors);
-        // Summed match by match, in order: the cost does not depend on the block size.
+        errors.iter_mut().zip(block).for_each(|(e2, c)| *e2 = model.squared_error(c));
         errors.iter().fold(sofar, |(n, cost), &e2| (n + usize::from(e2 < t2), cost + e2.min(t2)))
     })
 }
