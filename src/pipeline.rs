@@ -21,7 +21,7 @@ use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
 use crate::vision::flow::{DisParams, dense_flow};
 use crate::vision::regions::{Region, regions};
-use crate::vision::resize::{resize_bilinear, resize_nearest};
+use crate::vision::resize::{into_size, resize_nearest};
 use crate::vision::uncertainty::{UncertaintyParams, align};
 use crate::vision::warp::warp;
 use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
@@ -112,8 +112,7 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
 ) -> Result<Prepared, String> {
     let (w, h) = descriptor.input_size();
     // Taken by value: frames already at the working size (a robot's 640×480) are used without a copy.
-    let working = |img: RgbImage| if (img.width(), img.height()) == (w, h) { img } else { resize_bilinear(&img, w, h) };
-    let (live, reference) = (working(live), working(reference));
+    let (live, reference) = (into_size(live, w, h), into_size(reference, w, h));
     let live_grid = timings.time("descriptors", || descriptor.describe(&live))?;
     let params = settings.attention;
     let attending = settings.stages.attention && settings.polarity != Polarity::None;
@@ -175,12 +174,12 @@ pub fn detect(
     let attention = resize_nearest(&prepared.attention, cols, rows);
     let prob = timings.time("detector", || detector.predict(&prepared.live, &prepared.warped, &attention))?;
     timings.time("postprocess", || {
-        let prob = resize_bilinear(&prob, w, h);
+        let prob = into_size(prob, w, h);
         let confidence = match &prepared.uncertainty {
             Some(u) => GrayImage::from_fn_par(w, h, |x, y| prob.get(x, y) * (1.0 - u.get(x, y))),
             None => prob,
         };
-        let confidence = resize_bilinear(&confidence, size.0, size.1);
+        let confidence = into_size(confidence, size.0, size.1);
         let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
         Ok(Detected { confidence, mask, regions, attention: prepared.attention.clone() })
     })

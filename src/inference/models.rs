@@ -92,16 +92,23 @@ fn load<C>(
     Ok((Loaded { info, pool: SessionPool::new(sessions) }, contract))
 }
 
-/// Planar NCHW float32 of one RGB image.
+/// Planar NCHW float32 of one RGB image, each plane written once (no zero-filled buffer first).
 fn planar(image: &RgbImage) -> Vec<f32> {
-    let n = image.width() * image.height();
-    let mut out = vec![0.0; 3 * n];
-    for (i, p) in image.data().iter().enumerate() {
-        for c in 0..3 {
-            out[c * n + i] = p[c];
-        }
+    let pixels = image.data();
+    let mut out = Vec::with_capacity(3 * pixels.len());
+    for c in 0..3 {
+        out.extend(pixels.iter().map(|p| p[c]));
     }
     out
+}
+
+/// One RGB image as the `1 × 3 × h × w` input of a model of `kind`, resized to `w × h` first unless it has
+/// that size already: the descriptor model's input is the pipeline's working size, so its frames are read
+/// as they are instead of through a 3.7 MB copy (640×480).
+fn image_tensor(image: &RgbImage, (w, h): (usize, usize), kind: ModelKind) -> Result<Tensor<f32>, String> {
+    let values =
+        if (image.width(), image.height()) == (w, h) { planar(image) } else { planar(&resize_bilinear(image, w, h)) };
+    Tensor::from_array(([1usize, 3, h, w], values)).map_err(run_error(kind))
 }
 
 fn run_error(kind: ModelKind) -> impl Fn(ort::Error) -> String {
@@ -130,9 +137,7 @@ impl PatchDescriptor {
     /// Descriptors of `image`, resized to the model's input first.
     pub fn describe(&self, image: &RgbImage) -> Result<DescriptorGrid, String> {
         let (w, h) = self.input;
-        let resized = resize_bilinear(image, w, h);
-        let input =
-            Tensor::from_array(([1usize, 3, h, w], planar(&resized))).map_err(run_error(ModelKind::PatchDescriptor))?;
+        let input = image_tensor(image, (w, h), ModelKind::PatchDescriptor)?;
         let (rows, cols) = (h / self.stride, w / self.stride);
         let values = self.loaded.pool.with_session(|session| {
             let outputs = session.run(ort::inputs!["image" => input]).map_err(run_error(ModelKind::PatchDescriptor))?;
@@ -187,10 +192,7 @@ impl ChangeDetector {
                 attention.width()
             ));
         }
-        let tensor = |image: &RgbImage| {
-            Tensor::from_array(([1usize, 3, h, w], planar(&resize_bilinear(image, w, h)))).map_err(run_error(kind))
-        };
-        let (live, reference) = (tensor(live)?, tensor(reference)?);
+        let (live, reference) = (image_tensor(live, (w, h), kind)?, image_tensor(reference, (w, h), kind)?);
         let mask: Vec<f32> = attention.data().iter().map(|&b| if b { 1.0 } else { 0.0 }).collect();
         let attention = Tensor::from_array(([1usize, 1, rows, cols], mask)).map_err(run_error(kind))?;
         let prob = self.loaded.pool.with_session(|session| {
@@ -222,10 +224,7 @@ impl Aligner {
     pub fn align(&self, live: &RgbImage, reference: &RgbImage) -> Result<(FlowField, GrayImage), String> {
         let kind = ModelKind::Aligner;
         let (w, h) = self.input;
-        let tensor = |image: &RgbImage| {
-            Tensor::from_array(([1usize, 3, h, w], planar(&resize_bilinear(image, w, h)))).map_err(run_error(kind))
-        };
-        let (source, target) = (tensor(reference)?, tensor(live)?);
+        let (source, target) = (image_tensor(reference, (w, h), kind)?, image_tensor(live, (w, h), kind)?);
         let (flow, uncertainty) = self.loaded.pool.with_session(|session| {
             let outputs = session.run(ort::inputs!["source" => source, "target" => target]).map_err(run_error(kind))?;
             let (_, flow) = outputs["flow"].try_extract_tensor::<f32>().map_err(run_error(kind))?;
@@ -309,6 +308,23 @@ mod tests {
     use super::*;
     use crate::config::InferenceConfig;
     use crate::inference::testing::{ALIGNER_FIXTURE, inference_config};
+
+    /// A model input is channel-planar (all red values, then green, then blue, each row-major), taken as is
+    /// at the model's size and resized otherwise.
+    #[test]
+    fn an_image_becomes_a_planar_tensor_resized_only_when_its_size_differs() {
+        let image = RgbImage::from_fn(3, 2, |x, y| [x as f32, y as f32, 10.0 + (x + 3 * y) as f32]);
+        let kind = ModelKind::ChangeDetector;
+        let tensor = image_tensor(&image, (3, 2), kind).unwrap();
+        let (shape, values) = tensor.extract_tensor();
+        assert_eq!(&**shape, &[1, 3, 2, 3]);
+        let expected = [0., 1., 2., 0., 1., 2., 0., 0., 0., 1., 1., 1., 10., 11., 12., 13., 14., 15.];
+        assert_eq!(values, &expected);
+        let halved = image_tensor(&RgbImage::from_fn(6, 4, |_, _| [0.25, 0.5, 1.0]), (3, 2), kind).unwrap();
+        let (shape, values) = halved.extract_tensor();
+        assert_eq!(&**shape, &[1, 3, 2, 3]);
+        assert!(values.chunks(6).zip([0.25, 0.5, 1.0]).all(|(plane, v)| plane.iter().all(|&x| x == v)), "{values:?}");
+    }
 
     /// Every shipped model loads through ort, fits its contract and computes what the contract says.
     #[test]

@@ -10,6 +10,12 @@ fn source_coordinate(dst: usize, scale: f32) -> f32 {
     (dst as f32 + 0.5) * scale - 0.5
 }
 
+/// [`resize_bilinear`] of an image the caller gives up: returned as it is when it has the size already,
+/// so a frame at the models' sizes (a robot's 640×480) is not copied.
+pub fn into_size<T: Pixel + Default>(img: Image<T>, width: usize, height: usize) -> Image<T> {
+    if (img.width(), img.height()) == (width, height) { img } else { resize_bilinear(&img, width, height) }
+}
+
 /// Bilinear resize to `width × height`.
 pub fn resize_bilinear<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) -> Image<T> {
     if (img.width(), img.height()) == (width, height) {
