@@ -146,6 +146,8 @@ pub struct LogConfig {
 pub struct AttentionConfig {
     /// Window radius (cells) of the search in the sequence's other references; 0 = every pair.
     pub search_radius_cells: usize,
+    /// RANSAC's most samples for the references searched in a window.
+    pub window_ransac_samples: usize,
     /// Decoded reference descriptor grids kept in memory between detections; 0 = none.
     pub reference_grid_cache: usize,
 }
@@ -153,14 +155,21 @@ pub struct AttentionConfig {
 /// Largest `attention.search_radius_cells`: beyond it the window covers any grid a model here produces.
 pub const MAX_SEARCH_RADIUS_CELLS: usize = 64;
 
+/// Largest `attention.window_ransac_samples`: RANSAC's own default budget is 2000 samples.
+pub const MAX_WINDOW_RANSAC_SAMPLES: usize = 2000;
+
 /// Largest `attention.reference_grid_cache`: 4096 grids of the shipped model hold 2.5 GB.
 pub const MAX_REFERENCE_GRID_CACHE: usize = 4096;
 
 impl AttentionConfig {
-    /// Stage 2's settings with this search window.
+    /// Stage 2's settings with this search window and RANSAC budget.
     pub fn params(&self) -> AttentionParams {
         let search_radius_cells = (self.search_radius_cells > 0).then_some(self.search_radius_cells);
-        AttentionParams { search_radius_cells, ..AttentionParams::default() }
+        AttentionParams {
+            search_radius_cells,
+            window_ransac_samples: self.window_ransac_samples,
+            ..AttentionParams::default()
+        }
     }
 }
 
@@ -261,6 +270,12 @@ impl Config {
             return Err(key_error(
                 "attention.search_radius_cells",
                 format!("must be at most {MAX_SEARCH_RADIUS_CELLS} (0 searches every pair)"),
+            ));
+        }
+        if !(1..=MAX_WINDOW_RANSAC_SAMPLES).contains(&self.attention.window_ransac_samples) {
+            return Err(key_error(
+                "attention.window_ransac_samples",
+                format!("must be between 1 and {MAX_WINDOW_RANSAC_SAMPLES}"),
             ));
         }
         if self.attention.reference_grid_cache > MAX_REFERENCE_GRID_CACHE {
@@ -454,6 +469,18 @@ mod tests {
         assert_eq!(wide.attention.params().search_radius_cells, Some(64));
         let err = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "65")])).unwrap_err();
         assert!(err.to_string().contains("attention.search_radius_cells") && err.to_string().contains("64"), "{err}");
+    }
+
+    #[test]
+    fn the_window_ransac_budget_is_configured_and_bounded() {
+        assert_eq!(Config::defaults().attention.params().window_ransac_samples, 300);
+        let set = |v: &str| Config::load_from(None, env(&[("CHANGEDET__ATTENTION__WINDOW_RANSAC_SAMPLES", v)]));
+        assert_eq!(set("2000").unwrap().attention.params().window_ransac_samples, 2000);
+        assert_eq!(set("1").unwrap().attention.params().window_ransac_samples, 1);
+        for bad in ["0", "2001"] {
+            let err = set(bad).unwrap_err().to_string();
+            assert!(err.contains("attention.window_ransac_samples") && err.contains("2000"), "{bad}: {err}");
+        }
     }
 
     #[test]

@@ -14,7 +14,9 @@
 //! cell ([`super::mnn`]); its homography then says where each live cell should
 //! appear in the other references of the sequence, which are only searched in a
 //! window around that position ([`AttentionParams::search_radius_cells`]), in
-//! parallel. Without that homography every reference is searched in full.
+//! parallel, and verified with a smaller RANSAC budget
+//! ([`AttentionParams::window_ransac_samples`]). Without that homography every
+//! reference is searched in full.
 
 use std::borrow::Borrow;
 
@@ -68,6 +70,9 @@ pub enum Verification {
 /// Default of [`AttentionParams::search_radius_cells`], chosen on the simulator (docs/results.md).
 pub const SEARCH_RADIUS_CELLS: usize = 6;
 
+/// Default of [`AttentionParams::window_ransac_samples`], chosen on the validation site (docs/results.md).
+pub const WINDOW_RANSAC_SAMPLES: usize = 300;
+
 /// Settings of stage 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttentionParams {
@@ -78,13 +83,24 @@ pub struct AttentionParams {
     /// Radius (cells) of the window in which the other references of the sequence are searched, around
     /// the position the matched reference's homography predicts; `None` searches every pair.
     pub search_radius_cells: Option<usize>,
+    /// RANSAC's most samples for the references searched in a window, in place of
+    /// `ransac.max_iterations` (which the matched reference keeps: its homography places the windows and
+    /// seeds DIS). The bound only binds where few matches agree on a homography (an inlier ratio below
+    /// about 0.4; the adaptive count stops earlier otherwise), a far reference of the sequence, whose 1000
+    /// samples were most of stage 2's RANSAC time and changed no validation result (docs/results.md).
+    pub window_ransac_samples: usize,
 }
 
 impl Default for AttentionParams {
     fn default() -> Self {
         // A cell centre is only known to ±stride/2, so the threshold is about one stride (16 px).
         let ransac = RansacConfig { inlier_threshold_px: 16.0, max_iterations: 1000, ..RansacConfig::default() };
-        Self { verification: Verification::Homography, ransac, search_radius_cells: Some(SEARCH_RADIUS_CELLS) }
+        Self {
+            verification: Verification::Homography,
+            ransac,
+            search_radius_cells: Some(SEARCH_RADIUS_CELLS),
+            window_ransac_samples: WINDOW_RANSAC_SAMPLES,
+        }
     }
 }
 
@@ -180,13 +196,17 @@ pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
             (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
         WindowedSearch::new(live, &expected, radius)
     });
+    let windowed = AttentionParams {
+        ransac: RansacConfig { max_iterations: params.window_ransac_samples, ..params.ransac },
+        ..*params
+    };
     let mut found: Vec<Option<ReferenceMatch>> = references
         .par_iter()
         .enumerate()
         .map(|(k, r)| {
             let r = r.borrow();
             (k != matched && usable(r)).then(|| match &search {
-                Some(search) => verify(live, r, search.matches(r), params),
+                Some(search) => verify(live, r, search.matches(r), &windowed),
                 None => match_reference(live, r, params),
             })
         })
@@ -254,6 +274,26 @@ mod tests {
         assert_eq!(found[1].inlier_count(), 0);
         assert!(combine(&live, &found, Polarity::Inliers).data().iter().all(|&b| !b));
         assert!(combine(&live, &found[..1], Polarity::Inliers).data().iter().all(|&b| b));
+    }
+
+    #[test]
+    fn the_references_searched_in_a_window_have_their_own_ransac_budget() {
+        let (rows, cols) = (10, 12);
+        let live = grid(rows, cols, |r, c| r * cols + c);
+        let sequence = [grid(rows, cols, |r, c| r * cols + c), grid(rows, cols, |r, c| r * cols + c)];
+        let verified: Vec<ReferenceMatch> =
+            match_sequence(&live, &sequence, 0, &AttentionParams::default()).into_iter().flatten().collect();
+        assert_eq!(verified.iter().map(ReferenceMatch::inlier_count).collect::<Vec<_>>(), [rows * cols; 2]);
+        // Without samples the windowed reference finds no consensus; the matched one keeps its budget.
+        let params = AttentionParams { window_ransac_samples: 0, ..AttentionParams::default() };
+        let found: Vec<ReferenceMatch> = match_sequence(&live, &sequence, 0, &params).into_iter().flatten().collect();
+        assert_eq!(found[0], verified[0]);
+        assert_eq!(found[1].matches, verified[1].matches);
+        assert_eq!((found[1].inlier_count(), found[1].homography), (0, None));
+        // Searched in full (no window), every reference keeps the full budget.
+        let full = AttentionParams { search_radius_cells: None, ..params };
+        let found: Vec<ReferenceMatch> = match_sequence(&live, &sequence, 0, &full).into_iter().flatten().collect();
+        assert_eq!(found[1].inlier_count(), rows * cols);
     }
 
     #[test]
