@@ -21,7 +21,7 @@ use super::runtime::environment;
 use crate::config::InferenceConfig;
 use crate::vision::attention::Polarity;
 use crate::vision::flow::{FlowField, rescale};
-use crate::vision::resize::resize_bilinear;
+use crate::vision::resize::{resize_bilinear, resized};
 use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
 
 /// What a loaded model is, for `/readyz`, logs and detection results.
@@ -106,9 +106,7 @@ fn planar(image: &RgbImage) -> Vec<f32> {
 /// that size already: the descriptor model's input is the pipeline's working size, so its frames are read
 /// as they are instead of through a 3.7 MB copy (640×480).
 fn image_tensor(image: &RgbImage, (w, h): (usize, usize), kind: ModelKind) -> Result<Tensor<f32>, String> {
-    let values =
-        if (image.width(), image.height()) == (w, h) { planar(image) } else { planar(&resize_bilinear(image, w, h)) };
-    Tensor::from_array(([1usize, 3, h, w], values)).map_err(run_error(kind))
+    Tensor::from_array(([1usize, 3, h, w], planar(&resized(image, w, h)))).map_err(run_error(kind))
 }
 
 fn run_error(kind: ModelKind) -> impl Fn(ort::Error) -> String {

@@ -4,23 +4,37 @@
 //! `interpolate(..., align_corners=False)` that the training side uses, so that what the models see here
 //! matches what they were trained on.
 
+use std::borrow::Cow;
+
 use super::image::{Image, Pixel};
 
 fn source_coordinate(dst: usize, scale: f32) -> f32 {
     (dst as f32 + 0.5) * scale - 0.5
 }
 
+/// Bilinear resize to `width × height` (a copy when `img` has that size already).
+pub fn resize_bilinear<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) -> Image<T> {
+    resized(img, width, height).into_owned()
+}
+
+/// `img` at `width × height`: borrowed as it is when it has that size (a model's input built from a frame
+/// at the model's size reads the frame itself), resampled otherwise.
+pub fn resized<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) -> Cow<'_, Image<T>> {
+    if (img.width(), img.height()) == (width, height) {
+        Cow::Borrowed(img)
+    } else {
+        Cow::Owned(resample(img, width, height))
+    }
+}
+
 /// [`resize_bilinear`] of an image the caller gives up: returned as it is when it has the size already,
 /// so a frame at the models' sizes (a robot's 640×480) is not copied.
 pub fn into_size<T: Pixel + Default>(img: Image<T>, width: usize, height: usize) -> Image<T> {
-    if (img.width(), img.height()) == (width, height) { img } else { resize_bilinear(&img, width, height) }
+    if (img.width(), img.height()) == (width, height) { img } else { resample(&img, width, height) }
 }
 
-/// Bilinear resize to `width × height`.
-pub fn resize_bilinear<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) -> Image<T> {
-    if (img.width(), img.height()) == (width, height) {
-        return img.clone();
-    }
+/// The bilinear resampling itself.
+fn resample<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) -> Image<T> {
     let sx = img.width() as f32 / width as f32;
     let sy = img.height() as f32 / height as f32;
     let xs: Vec<f32> = (0..width).map(|x| source_coordinate(x, sx)).collect();

@@ -34,14 +34,20 @@ impl Homography {
     /// Image of `p`, or `None` when it maps to (near) infinity.
     #[inline]
     pub fn apply(&self, p: [f64; 2]) -> Option<[f64; 2]> {
+        let (q, w) = self.project(p);
+        if at_infinity(w) { None } else { Some(q) }
+    }
+
+    /// `H · p` divided by its third coordinate, and that coordinate, computed without a branch (the
+    /// quotient is meaningless where [`at_infinity`] holds): RANSAC's scoring loop then computes two
+    /// matches per vector instruction, which halved the divisions' share of RANSAC.
+    #[inline]
+    fn project(&self, [x, y]: [f64; 2]) -> ([f64; 2], f64) {
         let m = &self.0;
-        let w = m[(2, 0)] * p[0] + m[(2, 1)] * p[1] + m[(2, 2)];
-        if w.abs() < 1e-12 {
-            return None;
-        }
-        let x = (m[(0, 0)] * p[0] + m[(0, 1)] * p[1] + m[(0, 2)]) / w;
-        let y = (m[(1, 0)] * p[0] + m[(1, 1)] * p[1] + m[(1, 2)]) / w;
-        Some([x, y])
+        let w = m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)];
+        let px = (m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)]) / w;
+        let py = (m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)]) / w;
+        ([px, py], w)
     }
 
     /// The inverse map, or `None` when `H` is singular.
@@ -131,18 +137,19 @@ pub fn transfer_error(h: &Homography, c: &Correspondence) -> f64 {
     squared_transfer_error(h, c).sqrt()
 }
 
-/// Its square, without the root: what RANSAC's scoring loop compares with the squared threshold. The
-/// operations of [`Homography::apply`] in the same order (so the same values), with the point at infinity
-/// chosen by a select instead of a branch, so that the scoring loop computes two matches per vector
-/// instruction (which halved the divisions' share of RANSAC).
+/// Whether a projected point's third coordinate `w` puts it at (near) infinity.
+#[inline]
+fn at_infinity(w: f64) -> bool {
+    w.abs() < 1e-12
+}
+
+/// Its square, without the root: what RANSAC's scoring loop compares with the squared threshold; the point
+/// at infinity is chosen by a select, not a branch ([`Homography::project`]).
 #[inline]
 fn squared_transfer_error(h: &Homography, c: &Correspondence) -> f64 {
-    let (m, [x, y]) = (&h.0, c.from);
-    let w = m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)];
-    let px = (m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)]) / w;
-    let py = (m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)]) / w;
+    let ([px, py], w) = h.project(c.from);
     let e2 = (px - c.to[0]).powi(2) + (py - c.to[1]).powi(2);
-    if w.abs() < 1e-12 { f64::INFINITY } else { e2 }
+    if at_infinity(w) { f64::INFINITY } else { e2 }
 }
 
 /// Symmetric transfer error: the mean of the forward error and the backward error `|H⁻¹ · to − from|`.
