@@ -27,40 +27,53 @@ pub(super) struct PatchGrid<'a> {
     pub patches: &'a [PatchFlow],
 }
 
-/// Jacobi sweeps of `u ← c · u_fit + (1 − c) · mean(4-neighbours)` on the `nx × ny` patch grid: each
-/// patch is anchored to its own fit in proportion to its confidence `c` and interpolated from its
-/// neighbours otherwise (a screened diffusion). Patch means are left as fitted.
-pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, iterations: usize) {
+/// Relaxation factor of [`propagate`]'s successive over-relaxation: at 1.8 the fill of a 80 × 60 grid settles
+/// in tens of sweeps, where plain Jacobi sweeps needed about 200 (`examples/flow_eval.rs`).
+const OVER_RELAXATION: f32 = 1.8;
+
+/// [`propagate`] stops once no patch moved by more than this in a sweep (pixels of the level).
+const PROPAGATION_TOLERANCE_PX: f32 = 0.005;
+
+/// Solves `u = c · u_fit + (1 − c) · mean(4-neighbours of u)` on the `nx × ny` patch grid by at most
+/// `max_sweeps` sweeps of successive over-relaxation: each patch is anchored to its own fit in proportion to
+/// its confidence `c` and interpolated from its neighbours otherwise (a screened diffusion), so a flat wall
+/// takes the flow of the edges around it. Solved to convergence rather than for a few sweeps, because a
+/// fill that stops early leaves the wall's interior at its drifted fit. Patch means are left as fitted.
+pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_sweeps: usize) {
     if nx * ny != patches.len() || patches.is_empty() {
         return;
     }
     let fit: Vec<[f32; 2]> = patches.iter().map(|p| p.u).collect();
-    let mut cur = fit.clone();
-    for _ in 0..iterations {
-        let next: Vec<[f32; 2]> = (0..nx * ny)
-            .into_par_iter()
-            .map(|i| {
-                let (x, y) = (i % nx, i / nx);
-                let (mut s, mut n) = ([0.0f32; 2], 0.0f32);
-                for (ok, j) in
-                    [(x > 0, i.wrapping_sub(1)), (x + 1 < nx, i + 1), (y > 0, i.wrapping_sub(nx)), (y + 1 < ny, i + nx)]
-                {
-                    if ok {
-                        s = [s[0] + cur[j][0], s[1] + cur[j][1]];
-                        n += 1.0;
-                    }
+    let mut u = fit.clone();
+    for _ in 0..max_sweeps {
+        let mut largest_step = 0.0f32;
+        for i in 0..nx * ny {
+            let (x, y) = (i % nx, i / nx);
+            let (mut sum, mut n) = ([0.0f32; 2], 0.0f32);
+            for (inside, j) in
+                [(x > 0, i.wrapping_sub(1)), (x + 1 < nx, i + 1), (y > 0, i.wrapping_sub(nx)), (y + 1 < ny, i + nx)]
+            {
+                if inside {
+                    sum = [sum[0] + u[j][0], sum[1] + u[j][1]];
+                    n += 1.0;
                 }
-                let c = patches[i].confidence;
-                if n == 0.0 {
-                    return fit[i];
-                }
-                [c * fit[i][0] + (1.0 - c) * s[0] / n, c * fit[i][1] + (1.0 - c) * s[1] / n]
-            })
-            .collect();
-        cur = next;
+            }
+            if n == 0.0 {
+                continue;
+            }
+            let c = patches[i].confidence;
+            for k in 0..2 {
+                let step = OVER_RELAXATION * (c * fit[i][k] + (1.0 - c) * sum[k] / n - u[i][k]);
+                u[i][k] += step;
+                largest_step = largest_step.max(step.abs());
+            }
+        }
+        if largest_step < PROPAGATION_TOLERANCE_PX {
+            break;
+        }
     }
-    for (p, u) in patches.iter_mut().zip(cur) {
-        p.u = u;
+    for (p, v) in patches.iter_mut().zip(u) {
+        p.u = v;
     }
 }
 
@@ -90,4 +103,39 @@ pub(super) fn densify(target: &GrayImage, source: &GrayImage, grid: &PatchGrid<'
         }
     });
     Image::from_vec(w, h, out).expect("same size")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Between two columns of textured patches, a flat stretch whose fits drifted takes the harmonic
+    /// interpolation of their flows, which on this grid is linear across it; the textured patches keep
+    /// their own fits.
+    #[test]
+    fn a_flat_stretch_between_two_edges_takes_their_flows_linearly() {
+        let (nx, ny) = (12, 7);
+        let patch = |u, confidence| PatchFlow { u, mean_t: 0.5, mean_s: 0.5, confidence };
+        let mut patches: Vec<PatchFlow> = (0..nx * ny)
+            .map(|i| match i % nx {
+                0 => patch([0.0, 0.0], 1.0),
+                x if x == nx - 1 => patch([11.0, -5.5], 1.0),
+                _ => patch([40.0, 30.0], 0.0),
+            })
+            .collect();
+        propagate(&mut patches, nx, ny, 1000);
+        for (i, p) in patches.iter().enumerate() {
+            let t = (i % nx) as f32 / (nx - 1) as f32;
+            let want = [11.0 * t, -5.5 * t];
+            assert!(
+                (p.u[0] - want[0]).abs() < 0.05 && (p.u[1] - want[1]).abs() < 0.05,
+                "{:?} at {i}, want {want:?}",
+                p.u
+            );
+        }
+        // Without sweeps the fits stay as they are.
+        let mut untouched = vec![patch([40.0, 30.0], 0.0); nx * ny];
+        propagate(&mut untouched, nx, ny, 0);
+        assert!(untouched.iter().all(|p| p.u == [40.0, 30.0]));
+    }
 }

@@ -12,14 +12,16 @@
 //!    inverse-compositional Lucas–Kanade, starting from the coarser level's flow and from the displacement
 //!    the homography prior predicts, whichever fits better; the Gauss–Newton step is damped where the
 //!    patch is textureless ([`DisParams::min_gradient`]) so it does not drift with sensor noise;
-//! 3. optionally, weakly textured patches are filled from their grid neighbours
-//!    ([`DisParams::propagation_iterations`]);
+//! 3. weakly textured patches are filled from their grid neighbours, solved to convergence
+//!    ([`DisParams::propagation_iterations`]; an addition to DIS, whose walls otherwise keep the flow the
+//!    coarser levels or the prior left there);
 //! 4. the patch displacements are densified per pixel (residual- and texture-weighted average) and
 //!    optionally smoothed by a few variational sweeps.
 //!
 //! The defaults were chosen on the project's simulator (`examples/flow_eval.rs`): stopping at level 1
 //! (half resolution) and upsampling was both more accurate and 3× faster than refining at full
-//! resolution, and grid propagation and variational refinement did not lower the median error there.
+//! resolution; the grid fill solved to convergence lowered the median error (3.91 → 3.73 px, textured
+//! pixels 1.63 → 1.41 px) where a few Jacobi sweeps had not, and variational refinement did not.
 //!
 //! Convention: the flow maps each target (live) pixel to the source (reference): `source_xy = target_xy +
 //! flow`, pixel centres at integer coordinates (see [`crate::vision::image`]).
@@ -53,7 +55,8 @@ pub struct DisParams {
     /// Gradient magnitude (intensity in `[0, 1]` per pixel) below which a patch direction counts as
     /// textureless; damps the Gauss–Newton step and sets the patch confidence.
     pub min_gradient: f32,
-    /// Jacobi sweeps per level that fill weakly textured patches from their grid neighbours (0 = off).
+    /// Most over-relaxation sweeps per level of the fill of weakly textured patches from their grid
+    /// neighbours (0 = off); the fill stops earlier once it has converged.
     pub propagation_iterations: usize,
     /// Most pyramid levels (the coarsest is used first).
     pub max_levels: usize,
@@ -81,7 +84,7 @@ impl Default for DisParams {
             patch_stride: 4,
             iterations: 12,
             min_gradient: 0.005,
-            propagation_iterations: 0,
+            propagation_iterations: 30,
             max_levels: 6,
             min_level_side: 16,
             finest_level: 1,
