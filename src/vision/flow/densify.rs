@@ -34,10 +34,23 @@ const OVER_RELAXATION: f32 = 1.8;
 /// [`propagate`] stops once no patch moved by more than this in a sweep (pixels of the level).
 const PROPAGATION_TOLERANCE_PX: f32 = 0.005;
 
+/// Mean squared residual (intensities in `[0, 1]`) at which a patch's fit anchors the fill half as much as
+/// its texture alone would: an RMS residual of about 4.4 grey levels. Chosen on the project's simulator
+/// (`examples/flow_eval.rs`, median EPE 3.73 px without this term; 3.43 / 3.31 / 3.33 / 3.67 px at 1e-3 /
+/// 3e-4 / 1e-4 / 3e-5).
+const HALF_ANCHOR_RESIDUAL: f32 = 3e-4;
+
+/// How strongly a patch's own fit holds in [`propagate`]: its texture confidence, lowered where the fit
+/// does not explain the patch (an occlusion, a repeated texture locked one period off), so that such a
+/// patch is corrected by its neighbours instead of spreading its error over the wall beside it.
+fn anchor_weight(patch: &PatchFlow) -> f32 {
+    patch.confidence / (1.0 + patch.residual / HALF_ANCHOR_RESIDUAL)
+}
+
 /// Solves `u = c · u_fit + (1 − c) · mean(4-neighbours of u)` on the `nx × ny` patch grid by at most
 /// `max_sweeps` sweeps of successive over-relaxation: each patch is anchored to its own fit in proportion to
-/// its confidence `c` and interpolated from its neighbours otherwise (a screened diffusion), so a flat wall
-/// takes the flow of the edges around it. Solved to convergence rather than for a few sweeps, because a
+/// `c` ([`anchor_weight`]: its texture and how well the fit explains it) and interpolated from its
+/// neighbours otherwise (a screened diffusion), so a flat wall takes the flow of the edges around it. Solved to convergence rather than for a few sweeps, because a
 /// fill that stops early leaves the wall's interior at its drifted fit. Patch means are left as fitted.
 pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_sweeps: usize) {
     if nx * ny != patches.len() || patches.is_empty() {
@@ -61,7 +74,7 @@ pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_swe
             if n == 0.0 {
                 continue;
             }
-            let c = patches[i].confidence;
+            let c = anchor_weight(&patches[i]);
             for k in 0..2 {
                 let step = OVER_RELAXATION * (c * fit[i][k] + (1.0 - c) * sum[k] / n - u[i][k]);
                 u[i][k] += step;
@@ -115,7 +128,7 @@ mod tests {
     #[test]
     fn a_flat_stretch_between_two_edges_takes_their_flows_linearly() {
         let (nx, ny) = (12, 7);
-        let patch = |u, confidence| PatchFlow { u, mean_t: 0.5, mean_s: 0.5, confidence };
+        let patch = |u, confidence| PatchFlow { u, mean_t: 0.5, mean_s: 0.5, confidence, residual: 0.0 };
         let mut patches: Vec<PatchFlow> = (0..nx * ny)
             .map(|i| match i % nx {
                 0 => patch([0.0, 0.0], 1.0),
@@ -137,5 +150,23 @@ mod tests {
         let mut untouched = vec![patch([40.0, 30.0], 0.0); nx * ny];
         propagate(&mut untouched, nx, ny, 0);
         assert!(untouched.iter().all(|p| p.u == [40.0, 30.0]));
+    }
+
+    /// A textured patch whose fit leaves a large residual (an occlusion, a texture locked one period off)
+    /// takes its neighbours' flow; one that its fit explains keeps its own.
+    #[test]
+    fn a_textured_patch_that_its_fit_does_not_explain_takes_its_neighbours_flow() {
+        let (nx, ny, centre) = (5, 5, 12);
+        let neighbour = PatchFlow { u: [1.0, 2.0], mean_t: 0.5, mean_s: 0.5, confidence: 1.0, residual: 0.0 };
+        for (residual, want) in [(0.0, [20.0, 0.0]), (0.05, [1.0, 2.0])] {
+            let mut patches = vec![neighbour; nx * ny];
+            patches[centre] = PatchFlow { u: [20.0, 0.0], residual, ..neighbour };
+            propagate(&mut patches, nx, ny, 100);
+            let u = patches[centre].u;
+            assert!(
+                (u[0] - want[0]).abs() < 0.5 && (u[1] - want[1]).abs() < 0.5,
+                "residual {residual}: {u:?}, want {want:?}"
+            );
+        }
     }
 }

@@ -21,7 +21,8 @@
 //! The defaults were chosen on the project's simulator (`examples/flow_eval.rs`): stopping at level 1
 //! (half resolution) and upsampling was both more accurate and 3× faster than refining at full
 //! resolution; the grid fill solved to convergence lowered the median error (3.91 → 3.73 px, textured
-//! pixels 1.63 → 1.41 px) where a few Jacobi sweeps had not, and variational refinement did not.
+//! pixels 1.63 → 1.41 px) where a few Jacobi sweeps had not, and anchoring it by how well each patch's fit
+//! explains the patch lowered it again (3.31 px, textured 1.30 px); variational refinement did not.
 //!
 //! Convention: the flow maps each target (live) pixel to the source (reference): `source_xy = target_xy +
 //! flow`, pixel centres at integer coordinates (see [`crate::vision::image`]).

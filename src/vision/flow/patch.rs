@@ -40,6 +40,8 @@ pub(super) struct PatchFlow {
     pub mean_s: f32,
     /// Texture confidence in `[0, 1)`: `λ_min / (λ_min + λ)` of the Hessian and the damping `λ`.
     pub confidence: f32,
+    /// Mean squared mean-normalised residual of the patch at `u` (intensities in `[0, 1]`).
+    pub residual: f32,
 }
 
 /// Precomputed template data of one patch.
@@ -189,9 +191,9 @@ impl Template {
         let cost = self.cost(&buf, mean_s_final);
         let moved = ((u[0] - u0[0]).powi(2) + (u[1] - u0[1]).powi(2)).sqrt();
         if cost <= cost0 && moved <= self.p as f32 && u[0].is_finite() && u[1].is_finite() {
-            PatchFlow { u, mean_t: self.mean, mean_s: mean_s_final, confidence: self.confidence }
+            PatchFlow { u, mean_t: self.mean, mean_s: mean_s_final, confidence: self.confidence, residual: cost }
         } else {
-            PatchFlow { u: u0, mean_t: self.mean, mean_s: mean0, confidence: self.confidence }
+            PatchFlow { u: u0, mean_t: self.mean, mean_s: mean0, confidence: self.confidence, residual: cost0 }
         }
     }
 }
