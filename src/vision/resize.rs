@@ -30,7 +30,7 @@ pub fn resized<T: Pixel + Default>(img: &Image<T>, width: usize, height: usize) 
 /// [`resize_bilinear`] of an image the caller gives up: returned as it is when it has the size already,
 /// so a frame at the models' sizes (a robot's 640×480) is not copied.
 pub fn into_size<T: Pixel + Default>(img: Image<T>, width: usize, height: usize) -> Image<T> {
-    if (img.width(), img.height()) == (width, height) { img } else { resample(&img, width, height) }
+    if let Cow::Owned(resampled) = resized(&img, width, height) { resampled } else { img }
 }
 
 /// The bilinear resampling itself.

@@ -50,13 +50,15 @@ fn anchor_weight(patch: &PatchFlow) -> f32 {
 /// Solves `u = c · u_fit + (1 − c) · mean(4-neighbours of u)` on the `nx × ny` patch grid by at most
 /// `max_sweeps` sweeps of successive over-relaxation: each patch is anchored to its own fit in proportion to
 /// `c` ([`anchor_weight`]: its texture and how well the fit explains it) and interpolated from its
-/// neighbours otherwise (a screened diffusion), so a flat wall takes the flow of the edges around it. Solved to convergence rather than for a few sweeps, because a
-/// fill that stops early leaves the wall's interior at its drifted fit. Patch means are left as fitted.
+/// neighbours otherwise (a screened diffusion), so a flat wall takes the flow of the edges around it.
+/// Solved to convergence rather than for a few sweeps, because a fill that stops early leaves the wall's
+/// interior at its drifted fit. Patch means are left as fitted.
 pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_sweeps: usize) {
     if nx * ny != patches.len() || patches.is_empty() {
         return;
     }
     let fit: Vec<[f32; 2]> = patches.iter().map(|p| p.u).collect();
+    let anchors: Vec<f32> = patches.iter().map(anchor_weight).collect();
     let mut u = fit.clone();
     for _ in 0..max_sweeps {
         let mut largest_step = 0.0f32;
@@ -74,7 +76,7 @@ pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_swe
             if n == 0.0 {
                 continue;
             }
-            let c = anchor_weight(&patches[i]);
+            let c = anchors[i];
             for k in 0..2 {
                 let step = OVER_RELAXATION * (c * fit[i][k] + (1.0 - c) * sum[k] / n - u[i][k]);
                 u[i][k] += step;
