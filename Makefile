@@ -81,7 +81,7 @@ CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
 	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector \
-	regraph-detector quantize-detector fixtures
+	regraph-detector quantize-detector fixtures alignment-bound
 
 $(VPY): training/requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -180,6 +180,15 @@ train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT 
 eval: $(MODEL_DATA)/sim-test/manifest.json $(ORT_LIB) ## changedet eval of the shipped detector on unseen sites (docs/results.md)
 	$(CARGO) build --release --bin changedet
 	scripts/eval.sh --data $(MODEL_DATA)/sim-test --out $(MODEL_DATA)/eval --label proposed
+
+# sim-test through stages 0-2, for the diagnosis below (never for training or choosing anything).
+$(MODEL_DATA)/pre-test/preprocess.json: $(MODEL_DATA)/sim-test/manifest.json $(ORT_LIB)
+	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-test --out $(MODEL_DATA)/pre-test --overwrite
+
+alignment-bound: $(VPY) $(MODEL_DATA)/pre-test/preprocess.json ## What a perfect stage 1 would buy the shipped detector on sim-test, per domain and pooled over the unseen three
+	cd training && for d in flooring store office hallway store,office,hallway; do \
+	  $(VPY) -m changedet_training.alignment_bound --model ../models/change_detector_int8.onnx \
+	    --preprocessed $(MODEL_DATA)/pre-test --domains $$d --every 2 || exit 1; done
 
 export: export-descriptor export-detector ## Write models/*.onnx from the checkpoints (parity-checked)
 

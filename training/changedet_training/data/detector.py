@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch.nn import functional as F
 
@@ -27,15 +28,19 @@ class Sample:
     mask: torch.Tensor  # [H,W] int64, 1 = changed
 
 
+def resample_by_flow(image: torch.Tensor, flow: np.ndarray) -> torch.Tensor:
+    """[C,H,W] ``image`` sampled at every pixel + ``flow`` (H×W×2, pixels; bilinear, zero outside the image)."""
+    h, w = flow.shape[:2]
+    ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    f = torch.from_numpy(flow)
+    grid = torch.stack([(xs + f[..., 0]) / w * 2 - 1, (ys + f[..., 1]) / h * 2 - 1], -1)
+    return F.grid_sample(image[None], grid[None].float(), mode="bilinear", align_corners=False)[0]
+
+
 def warp_with_gt_flow(live: Frame, ref: Frame, dataset: Dataset, cache: FrameCache) -> torch.Tensor:
     """Reference image resampled at ``live pixel + flow`` (bilinear), zero where the flow is invalid."""
-    k = dataset.camera.intrinsics
     flow, valid = dense_flow(cache.depth(live), live.pose, cache.depth(ref), ref.pose, dataset.camera)
-    ys, xs = torch.meshgrid(torch.arange(k.height) + 0.5, torch.arange(k.width) + 0.5, indexing="ij")
-    flow_t = torch.from_numpy(flow)
-    grid = torch.stack([(xs + flow_t[..., 0]) / k.width * 2 - 1, (ys + flow_t[..., 1]) / k.height * 2 - 1], -1)
-    warped = F.grid_sample(to_tensor(cache.rgb(ref))[None], grid[None].float(), mode="bilinear", align_corners=False)[0]
-    return warped * torch.from_numpy(valid)[None].float()
+    return resample_by_flow(to_tensor(cache.rgb(ref)), flow) * torch.from_numpy(valid)[None].float()
 
 
 def gt_flow_samples(
