@@ -35,14 +35,14 @@ from .data import preprocessed
 from .data.detector import resample_by_flow
 from .data.geometry import dense_flow
 from .data.patches import to_tensor
-from .data.sim import Dataset
+from .data.sim import Camera, Dataset, Frame
 from .rescore import OnnxDetector
 from .train_detector import _prf
 
 VARIANTS = ("service", "service+unseen_removed", "true_warp", "true_warp+unseen_removed")
 
 
-def true_warp(live, ref, camera) -> tuple[torch.Tensor, torch.Tensor]:
+def true_warp(live: Frame, ref: Frame, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
     """The reference ``ref`` resampled onto the live frame at the ground-truth flow ([3,H,W] in [0,1], black
     where the flow leaves the reference), and the live pixels the reference sees ([H,W] bool)."""
     flow, seen = dense_flow(live.depth_m(), live.pose, ref.depth_m(), ref.pose, camera)
@@ -52,8 +52,8 @@ def true_warp(live, ref, camera) -> tuple[torch.Tensor, torch.Tensor]:
 def bound(
     model: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
     samples: list[preprocessed.StoredSample],
-    pairs: list[tuple],
-    camera,
+    pairs: list[tuple[Frame, Frame]],
+    camera: Camera,
     threshold: float,
 ) -> dict[str, dict[str, float]]:
     """Pooled precision / recall / F1 of ``model`` per variant (``VARIANTS``); ``pairs`` holds each sample's
