@@ -1,7 +1,8 @@
 //! Measures stage 1 (DIS flow + uncertainty) on the project's simulator against exact ground-truth flow.
 //!
-//! For each evaluated live frame: pair it with the nearest reference frame by SLAM pose (yaw within 1°
-//! preferred, DESIGN §2 stage 0), align the reference onto the live frame, and compare the flow with the
+//! For each evaluated live frame: pair it with a reference frame by the service's own rule on SLAM poses
+//! (`SiteMap::pair` with the default limits, DESIGN §2 stage 0; a frame the service would refuse is counted
+//! and skipped), align the reference onto the live frame, and compare the flow with the
 //! simulator's ground truth (from depth and true poses) on *static valid* pixels: ground truth valid (not
 //! occluded, inside the reference) and not marked changed. Reports end-point error statistics and the
 //! sparsification AUC of the uncertainty (remove the most uncertain pixels progressively; area under the
@@ -26,7 +27,9 @@
 //! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
 //! `match_reference`).
 
-use changedet::sim::{self, Camera, Dataset, Domain, FrameEntry, Pose2, Preset, RunKind};
+use changedet::domain::{Pose, RunId};
+use changedet::index::{PairingParams, SiteMap};
+use changedet::sim::{self, Camera, Dataset, Domain, DomainEntry, FrameEntry, Pose2, Preset, RunKind};
 use changedet::vision::flow::DisParams;
 use changedet::vision::ransac::{Correspondence, Homography};
 use changedet::vision::uncertainty::{UncertaintyParams, align};
@@ -34,6 +37,7 @@ use changedet::vision::{GrayImage, RgbImage};
 use std::error::Error;
 use std::path::PathBuf;
 use std::time::Instant;
+use uuid::Uuid;
 
 type Res<T> = Result<T, Box<dyn Error + Send + Sync>>;
 
@@ -111,16 +115,34 @@ fn parse() -> Res<Args> {
     Ok(a)
 }
 
-/// The design's pairing rule on SLAM poses: nearest reference with yaw within 1°, else nearest overall.
-fn pair<'a>(live: &Pose2, refs: &[&'a FrameEntry]) -> Option<&'a FrameEntry> {
-    let dist = |f: &&FrameEntry| (f.slam_pose.x - live.x).hypot(f.slam_pose.y - live.y);
-    let dyaw = |f: &&FrameEntry| {
-        let d = (f.slam_pose.yaw - live.yaw).rem_euclid(std::f64::consts::TAU);
-        d.min(std::f64::consts::TAU - d).to_degrees()
-    };
-    let nearest =
-        |it: &mut dyn Iterator<Item = &&'a FrameEntry>| it.min_by(|a, b| dist(a).total_cmp(&dist(b))).copied();
-    nearest(&mut refs.iter().filter(|f| dyaw(f) < 1.0)).or_else(|| nearest(&mut refs.iter()))
+/// One domain's reference frames indexed as the service indexes a site, so that each live frame is paired by
+/// the service's own rule (`SiteMap::pair`, default limits).
+struct References<'a> {
+    frames: Vec<&'a FrameEntry>,
+    map: SiteMap,
+}
+
+impl<'a> References<'a> {
+    fn new(domain: &'a DomainEntry) -> Res<Self> {
+        let (mut frames, mut rows) = (Vec::new(), Vec::new());
+        for run in domain.runs.iter().filter(|r| r.kind == RunKind::Reference) {
+            let run_id = RunId::parse(&run.id)?;
+            for f in &run.frames {
+                let pose = Pose::new(f.slam_pose.x, f.slam_pose.y, f.slam_pose.yaw)?;
+                rows.push((Uuid::from_u128(frames.len() as u128), run_id.clone(), f.index as u64, pose));
+                frames.push(f);
+            }
+        }
+        Ok(Self { frames, map: SiteMap::bulk(rows) })
+    }
+
+    /// The reference a detection at `live` would be aligned with; `None` where the service refuses it (no
+    /// reference within its distance and yaw limits).
+    fn pair(&self, live: &Pose2) -> Res<Option<&'a FrameEntry>> {
+        let pose = Pose::new(live.x, live.y, live.yaw)?;
+        let paired = self.map.pair(&pose, &PairingParams::default()).ok();
+        Ok(paired.map(|p| self.frames[p.matched.as_u128() as usize]))
+    }
 }
 
 /// Homography prior from SLAM poses alone, fitted to 25 live pixels mapped through a plane into the reference.
@@ -270,13 +292,13 @@ fn main() -> Res<()> {
     let mut secs = Vec::new();
     println!("params: {:?}, prior: {:?}\n{:?}", a.dis, a.prior, a.unc);
     for d in &ds.manifest.domains {
-        let refs: Vec<&FrameEntry> =
-            d.runs.iter().filter(|r| r.kind == RunKind::Reference).flat_map(|r| &r.frames).collect();
+        let refs = References::new(d)?;
         let lives: Vec<&FrameEntry> =
             d.runs.iter().filter(|r| r.kind == RunKind::Live).flat_map(|r| &r.frames).take(a.max_per_domain).collect();
-        let mut dom_epe = Vec::new();
+        let (mut dom_epe, mut refused) = (Vec::new(), 0usize);
         for live in lives {
-            let Some(reference) = pair(&live.slam_pose, &refs) else {
+            let Some(reference) = refs.pair(&live.slam_pose)? else {
+                refused += 1;
                 continue;
             };
             let to_gray = |f: &FrameEntry| -> Res<GrayImage> {
@@ -345,7 +367,12 @@ fn main() -> Res<()> {
             all_epe.extend(frame_epe);
         }
         if !dom_epe.is_empty() {
-            println!("{:9} median EPE {:.3} px over {} px", d.domain.name(), median(&mut dom_epe), dom_epe.len());
+            println!(
+                "{:9} median EPE {:.3} px over {} px ({refused} live frames refused by the pairing limits)",
+                d.domain.name(),
+                median(&mut dom_epe),
+                dom_epe.len()
+            );
         }
     }
     if all_epe.is_empty() {
