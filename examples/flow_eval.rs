@@ -27,8 +27,9 @@
 //! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
 //! `match_reference`).
 
-use changedet::domain::{Pose, RunId};
+use changedet::domain::Pose;
 use changedet::index::{PairingParams, SiteMap};
+use changedet::preprocess::{ReferenceFrames, index_references};
 use changedet::sim::{self, Camera, Dataset, Domain, DomainEntry, FrameEntry, Pose2, Preset, RunKind};
 use changedet::vision::flow::DisParams;
 use changedet::vision::ransac::{Correspondence, Homography};
@@ -37,7 +38,6 @@ use changedet::vision::{GrayImage, RgbImage};
 use std::error::Error;
 use std::path::PathBuf;
 use std::time::Instant;
-use uuid::Uuid;
 
 type Res<T> = Result<T, Box<dyn Error + Send + Sync>>;
 
@@ -115,25 +115,17 @@ fn parse() -> Res<Args> {
     Ok(a)
 }
 
-/// One domain's reference frames indexed as the service indexes a site, so that each live frame is paired by
-/// the service's own rule (`SiteMap::pair`, default limits).
+/// One domain's reference frames indexed as the service indexes a site (`changedet preprocess`'s index), so
+/// that each live frame is paired by the service's own rule (`SiteMap::pair`, default limits).
 struct References<'a> {
-    frames: Vec<&'a FrameEntry>,
     map: SiteMap,
+    frames: ReferenceFrames<'a>,
 }
 
 impl<'a> References<'a> {
     fn new(domain: &'a DomainEntry) -> Res<Self> {
-        let (mut frames, mut rows) = (Vec::new(), Vec::new());
-        for run in domain.runs.iter().filter(|r| r.kind == RunKind::Reference) {
-            let run_id = RunId::parse(&run.id)?;
-            for f in &run.frames {
-                let pose = Pose::new(f.slam_pose.x, f.slam_pose.y, f.slam_pose.yaw)?;
-                rows.push((Uuid::from_u128(frames.len() as u128), run_id.clone(), f.index as u64, pose));
-                frames.push(f);
-            }
-        }
-        Ok(Self { frames, map: SiteMap::bulk(rows) })
+        let (map, frames) = index_references(domain)?;
+        Ok(Self { map, frames })
     }
 
     /// The reference a detection at `live` would be aligned with; `None` where the service refuses it (no
@@ -141,7 +133,7 @@ impl<'a> References<'a> {
     fn pair(&self, live: &Pose2) -> Res<Option<&'a FrameEntry>> {
         let pose = Pose::new(live.x, live.y, live.yaw)?;
         let paired = self.map.pair(&pose, &PairingParams::default()).ok();
-        Ok(paired.map(|p| self.frames[p.matched.as_u128() as usize]))
+        Ok(paired.map(|p| self.frames[&p.matched].1))
     }
 }
 

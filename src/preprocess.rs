@@ -98,31 +98,37 @@ fn reference_id(run: usize, index: usize) -> Uuid {
     Uuid::from_u128(((run as u128) << 64) | index as u128)
 }
 
-/// One domain's reference frames, indexed as the service indexes a site.
+/// Each index id's reference frame, with the name of its run.
+pub type ReferenceFrames<'a> = HashMap<Uuid, (&'a str, &'a FrameEntry)>;
+
+/// One domain's reference frames indexed as the service indexes a site, and each index id's frame (with its
+/// run's name): what anything pairing simulator frames by the service's rule needs (`examples/flow_eval.rs`
+/// too).
+pub fn index_references(entry: &DomainEntry) -> Result<(SiteMap, ReferenceFrames<'_>)> {
+    let mut rows = Vec::new();
+    let mut frames = HashMap::new();
+    for (r, run) in entry.runs.iter().enumerate().filter(|(_, run)| run.kind == RunKind::Reference) {
+        let run_id = RunId::parse(&run.id)?;
+        for f in &run.frames {
+            let id = reference_id(r, f.index);
+            rows.push((id, run_id.clone(), f.index as u64, Pose::new(f.slam_pose.x, f.slam_pose.y, f.slam_pose.yaw)?));
+            frames.insert(id, (run.id.as_str(), f));
+        }
+    }
+    Ok((SiteMap::bulk(rows), frames))
+}
+
+/// One domain's reference frames, indexed as the service indexes a site, with their descriptors on demand.
 struct ReferenceMap<'a> {
     map: SiteMap,
-    frames: HashMap<Uuid, (&'a str, &'a FrameEntry)>,
+    frames: ReferenceFrames<'a>,
     descriptors: HashMap<Uuid, DescriptorGrid>,
 }
 
 impl<'a> ReferenceMap<'a> {
     fn new(entry: &'a DomainEntry) -> Result<Self> {
-        let mut rows = Vec::new();
-        let mut frames = HashMap::new();
-        for (r, run) in entry.runs.iter().enumerate().filter(|(_, run)| run.kind == RunKind::Reference) {
-            let run_id = RunId::parse(&run.id)?;
-            for f in &run.frames {
-                let id = reference_id(r, f.index);
-                rows.push((
-                    id,
-                    run_id.clone(),
-                    f.index as u64,
-                    Pose::new(f.slam_pose.x, f.slam_pose.y, f.slam_pose.yaw)?,
-                ));
-                frames.insert(id, (run.id.as_str(), f));
-            }
-        }
-        Ok(Self { map: SiteMap::bulk(rows), frames, descriptors: HashMap::new() })
+        let (map, frames) = index_references(entry)?;
+        Ok(Self { map, frames, descriptors: HashMap::new() })
     }
 
     fn descriptors(&mut self, id: Uuid, dataset: &Dataset, model: &PatchDescriptor) -> Result<DescriptorGrid> {
