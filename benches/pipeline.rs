@@ -82,16 +82,17 @@ fn bench(c: &mut Criterion) {
     group.bench_function("mnn_21_references", |b| {
         b.iter(|| grids.par_iter().map(|g| mutual_nearest_neighbours(&live_grid, g).len()).sum::<usize>())
     });
-    // Stage 2's windows: where the matched reference's homography puts each live cell.
+    // The windowed search's kernel alone: the 20 other references, each in windows around where the
+    // matched reference's homography puts the live cells (stage 2 proper chains the homographies).
     let anchor = prior.expect("the bench's matched reference has a homography");
     let expected: Vec<Option<[f64; 2]>> =
         (0..live_grid.len()).map(|i| anchor.apply(live_grid.centre(i)).map(|p| live_grid.grid_position(p))).collect();
     let radius = params.search_radius_cells.expect("the default searches in a window");
     group.bench_function("mnn_windowed_20_references", |b| {
         b.iter(|| {
-            let search = WindowedSearch::new(&live_grid, &expected, radius);
-            let others = grids.par_iter().enumerate().filter(|&(k, _)| k != 10);
-            others.map(|(_, g)| search.matches(g).len()).sum::<usize>()
+            let search = WindowedSearch::new(&live_grid);
+            let others = grids.iter().enumerate().filter(|&(k, _)| k != 10);
+            others.map(|(_, g)| search.matches(g, &expected, radius).len()).sum::<usize>()
         })
     });
     group.bench_function("mnn_ransac_21_references", |b| {

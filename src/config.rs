@@ -462,7 +462,7 @@ mod tests {
     fn the_attention_search_window_is_configured_and_bounded() {
         let default = Config::defaults().attention.params();
         assert_eq!(default, AttentionParams::default());
-        assert_eq!(default.search_radius_cells, Some(6));
+        assert_eq!(default.search_radius_cells, Some(4));
         let every_pair = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "0")])).unwrap();
         assert_eq!(every_pair.attention.params().search_radius_cells, None);
         let wide = Config::load_from(None, env(&[("CHANGEDET__ATTENTION__SEARCH_RADIUS_CELLS", "64")])).unwrap();

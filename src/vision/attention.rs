@@ -11,12 +11,18 @@
 //! live patch).
 //!
 //! The matched reference (the one stage 1 aligns) is matched against every live
-//! cell ([`super::mnn`]); its homography then says where each live cell should
-//! appear in the other references of the sequence, which are only searched in a
-//! window around that position ([`AttentionParams::search_radius_cells`]), in
-//! parallel, and verified with a smaller RANSAC budget
-//! ([`AttentionParams::window_ransac_samples`]). Without that homography every
-//! reference is searched in full.
+//! cell ([`super::mnn`]). The others are walked outwards from it, one chain each
+//! way along the run: a reference's homography says where each live cell should
+//! appear in the next one, which is only searched in a window around that
+//! position ([`AttentionParams::search_radius_cells`]) and verified with a
+//! smaller RANSAC budget ([`AttentionParams::window_ransac_samples`]). Each
+//! window is placed by the frame one step nearer the matched one rather than by
+//! the matched one up to T steps away, so it can be small: 4 cells (validation
+//! F1 0.831, against 0.832 with 6-cell windows placed by the matched reference;
+//! placed that way, 4 cells had cost 0.013 in the eighth session;
+//! docs/results.md). The two chains run side by side, and each window search
+//! shares its cells out between the cores. Without the matched reference's
+//! homography every reference is searched in full.
 
 use std::borrow::Borrow;
 
@@ -68,7 +74,7 @@ pub enum Verification {
 }
 
 /// Default of [`AttentionParams::search_radius_cells`], chosen on the simulator (docs/results.md).
-pub const SEARCH_RADIUS_CELLS: usize = 6;
+pub const SEARCH_RADIUS_CELLS: usize = 4;
 
 /// Default of [`AttentionParams::window_ransac_samples`], chosen on the validation site (docs/results.md).
 pub const WINDOW_RANSAC_SAMPLES: usize = 300;
@@ -81,10 +87,11 @@ pub struct AttentionParams {
     /// RANSAC settings; the threshold is in pixels of the described image.
     pub ransac: RansacConfig,
     /// Radius (cells) of the window in which the other references of the sequence are searched, around
-    /// the position the matched reference's homography predicts; `None` searches every pair.
+    /// the position the homography of their neighbour towards the matched reference predicts; `None`
+    /// searches every pair.
     pub search_radius_cells: Option<usize>,
     /// RANSAC's most samples for the references searched in a window, in place of
-    /// `ransac.max_iterations` (which the matched reference keeps: its homography places the windows and
+    /// `ransac.max_iterations` (which the matched reference keeps: its homography starts both chains and
     /// seeds DIS). The bound only binds where few matches agree on a homography (an inlier ratio below
     /// about 0.4; the adaptive count stops earlier otherwise), a far reference of the sequence, whose 1000
     /// samples were most of stage 2's RANSAC time and changed no validation result (docs/results.md).
@@ -181,8 +188,11 @@ pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Pola
 
 /// Matches every reference of the sequence, in order; `None` for a grid whose layout differs from the
 /// live one (descriptors of another model), which then takes no part. `matched` is the position of the
-/// reference stage 1 aligns: it is searched in full, and its homography sets the windows of the others
-/// (see the module docs). The grids may be owned or shared (`Arc`, as the service's cache holds them).
+/// reference stage 1 aligns: it is searched in full. The others are searched in a window (see the module
+/// docs) along two chains walking away from it, one each way: each reference's windows sit where the
+/// homography of its neighbour towards `matched` puts the live cells (the last one RANSAC verified, so a
+/// reference without consensus passes its predecessor's on). The grids may be owned or shared (`Arc`, as
+/// the service's cache holds them).
 pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
     live: &DescriptorGrid,
     references: &[G],
@@ -191,30 +201,67 @@ pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
 ) -> Vec<Option<ReferenceMatch>> {
     let usable = |r: &DescriptorGrid| r.same_layout(live);
     let anchor = references.get(matched).map(G::borrow).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
-    let search = params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)).map(|(radius, h)| {
-        let expected: Vec<Option<[f64; 2]>> =
-            (0..live.len()).map(|i| h.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
-        WindowedSearch::new(live, &expected, radius)
-    });
-    let windowed = AttentionParams {
-        ransac: RansacConfig { max_iterations: params.window_ransac_samples, ..params.ransac },
-        ..*params
-    };
-    let mut found: Vec<Option<ReferenceMatch>> = references
-        .par_iter()
-        .enumerate()
-        .map(|(k, r)| {
-            let r = r.borrow();
-            (k != matched && usable(r)).then(|| match &search {
-                Some(search) => verify(live, r, search.matches(r), &windowed),
-                None => match_reference(live, r, params),
-            })
-        })
-        .collect();
+    let mut found: Vec<Option<ReferenceMatch>> = (0..references.len()).map(|_| None).collect();
+    match params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)) {
+        Some((radius, homography)) => {
+            let chain = Chain { live, search: WindowedSearch::new(live), radius, params, from: homography };
+            let walk = |order: Vec<usize>| chain.walk(order.into_iter().map(|k| (k, references[k].borrow())));
+            let (before, after) =
+                rayon::join(|| walk((0..matched).rev().collect()), || walk((matched + 1..references.len()).collect()));
+            for (k, m) in before.into_iter().chain(after) {
+                found[k] = m;
+            }
+        }
+        None => {
+            let searched = references.par_iter().enumerate().map(|(k, r)| {
+                let r = r.borrow();
+                (k != matched && usable(r)).then(|| match_reference(live, r, params))
+            });
+            found = searched.collect();
+        }
+    }
     if let Some(slot) = found.get_mut(matched) {
         *slot = anchor;
     }
     found
+}
+
+/// The windowed search of the references on one side of the matched one, nearest first.
+struct Chain<'a> {
+    live: &'a DescriptorGrid,
+    search: WindowedSearch,
+    radius: usize,
+    params: &'a AttentionParams,
+    /// The matched reference's homography, where the walk starts.
+    from: Homography,
+}
+
+impl Chain<'_> {
+    /// Matches `references` (position in the sequence, grid) in order, each in windows placed by the last
+    /// homography verified before it; `None` for a grid of another layout.
+    fn walk<'g>(
+        &self,
+        references: impl Iterator<Item = (usize, &'g DescriptorGrid)>,
+    ) -> Vec<(usize, Option<ReferenceMatch>)> {
+        let windowed = AttentionParams {
+            ransac: RansacConfig { max_iterations: self.params.window_ransac_samples, ..self.params.ransac },
+            ..*self.params
+        };
+        let live = self.live;
+        let mut homography = self.from;
+        references
+            .map(|(k, r)| {
+                if !r.same_layout(live) {
+                    return (k, None);
+                }
+                let expected: Vec<Option<[f64; 2]>> =
+                    (0..live.len()).map(|i| homography.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
+                let found = verify(live, r, self.search.matches(r, &expected, self.radius), &windowed);
+                homography = found.homography.unwrap_or(homography);
+                (k, Some(found))
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
@@ -294,6 +341,52 @@ mod tests {
         let full = AttentionParams { search_radius_cells: None, ..params };
         let found: Vec<ReferenceMatch> = match_sequence(&live, &sequence, 0, &full).into_iter().flatten().collect();
         assert_eq!(found[1].inlier_count(), rows * cols);
+    }
+
+    /// Live cell (r, c) shows up at (r, c + shift) of the grid; cells with no source show something new.
+    fn shifted_view(rows: usize, cols: usize, shift: isize) -> DescriptorGrid {
+        grid(rows, cols, move |r, c| {
+            let source = c as isize - shift;
+            if (0..cols as isize).contains(&source) { r * cols + source as usize } else { rows * cols + 1 }
+        })
+    }
+
+    #[test]
+    fn each_reference_is_searched_where_its_neighbour_towards_the_matched_one_puts_the_live_cells() {
+        let (rows, cols) = (12, 24);
+        // The view drifts 3 cells per reference away from the matched one (position 0): by the third it is
+        // 9 cells from where the matched reference's homography puts the live cells, beyond the 4-cell
+        // window, but never more than 3 from where its neighbour's puts them.
+        let sequence = [
+            shifted_view(rows, cols, 0),
+            shifted_view(rows, cols, 3),
+            shifted_view(rows, cols, 6),
+            shifted_view(rows, cols, 9),
+        ];
+        let params = AttentionParams { search_radius_cells: Some(4), ..AttentionParams::default() };
+        let found: Vec<ReferenceMatch> =
+            match_sequence(&live_of(rows, cols), &sequence, 0, &params).into_iter().flatten().collect();
+        let inliers: Vec<usize> = found.iter().map(ReferenceMatch::inlier_count).collect();
+        assert_eq!(inliers, [0, 3, 6, 9].map(|shift| rows * (cols - shift)));
+        // A reference with no consensus in between passes the last verified homography on.
+        let unrelated = grid(rows, cols, |_, _| rows * cols + 2);
+        let sequence =
+            [shifted_view(rows, cols, 0), shifted_view(rows, cols, 3), unrelated, shifted_view(rows, cols, 6)];
+        let found: Vec<ReferenceMatch> =
+            match_sequence(&live_of(rows, cols), &sequence, 0, &params).into_iter().flatten().collect();
+        let inliers: Vec<usize> = found.iter().map(ReferenceMatch::inlier_count).collect();
+        assert_eq!(inliers, [rows * cols, rows * (cols - 3), 0, rows * (cols - 6)]);
+        // The chains walk both ways from the matched reference.
+        let sequence = [shifted_view(rows, cols, 6), shifted_view(rows, cols, 3), shifted_view(rows, cols, 0)];
+        let found: Vec<ReferenceMatch> =
+            match_sequence(&live_of(rows, cols), &sequence, 2, &params).into_iter().flatten().collect();
+        let inliers: Vec<usize> = found.iter().map(ReferenceMatch::inlier_count).collect();
+        assert_eq!(inliers, [rows * (cols - 6), rows * (cols - 3), rows * cols]);
+    }
+
+    /// The live grid the shifted views are views of.
+    fn live_of(rows: usize, cols: usize) -> DescriptorGrid {
+        grid(rows, cols, |r, c| r * cols + c)
     }
 
     #[test]

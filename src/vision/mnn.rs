@@ -6,9 +6,13 @@
 //!   nalgebra) of `n × d × m`; 1200 × 128 × 1200 for the shipped model, ≈ 5 ms per reference on one core.
 //! * [`WindowedSearch`] compares a live cell only with the reference cells within a
 //!   window around where it is expected (the "spatial window around the expected position"). The
-//!   live grid is cut into tiles; each tile is multiplied by the union of its cells' windows (a small GEMM,
-//!   so the vector units stay busy) and the products outside a cell's own window are ignored, so the result
-//!   does not depend on the tiling. A 6-cell window computes about a quarter of the products.
+//!   live grid is cut into groups of 8 cells of a row; each group's products with the union of its cells'
+//!   windows come from a small kernel of its own ([`group_products`]) that reads the reference in place,
+//!   and the products outside a cell's own window are ignored, so the result does not depend on the
+//!   grouping. A 4-cell window computes about a tenth of the products. The kernel replaced one GEMM per
+//!   6 × 8 tile (nalgebra), which multiplied each cell by a union about twice its window after copying the
+//!   union out and packing it: 20 windowed references of `benches/pipeline.rs` took 20.7–22.6 ms with the
+//!   GEMM at 6 cells and 15.5–16.9 ms with the kernel at 4 (the kernel alone, at 6 cells, 22.9 ms).
 //!
 //! Ties go to the lower index on both sides, as a plain argmax would. After its GEMM, each form finds the
 //! best partners of both sides in one pass over the products it needs (the whole block, or each cell's
@@ -16,7 +20,7 @@
 //! the time spent after the GEMM (one reference on one core, `benches/pipeline.rs`'s frames: windowed
 //! 2.3–2.8 → 1.6–2.1 ms, full 5.7–7.2 → 4.9–6.6 ms).
 
-use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use super::descriptors::DescriptorGrid;
@@ -24,10 +28,16 @@ use super::descriptors::DescriptorGrid;
 /// Reference cells per thread of the full search.
 const FULL_SEARCH_CHUNK: usize = 300;
 
-/// Live cells per tile of [`WindowedSearch`] (rows, columns): 6×8 took 24–27 ms for the
-/// 20 windowed references of `benches/pipeline.rs` where 5×8 took 28–32 ms, 3×8 32 ms, 4×20 30 ms; with
-/// the window read out of a row-major product, 4×8, 8×8 and 6×10 were within the noise of 6×8.
-const TILE: (usize, usize) = (6, 8);
+/// Live cells per group of [`WindowedSearch`]: consecutive cells of one grid row, one per vector lane of
+/// the product kernel ([`group_products`]; 8 lanes are one AVX2 register).
+const GROUP: usize = 8;
+
+/// Reference cells per step of [`group_products`]: four accumulators of [`GROUP`] lanes each.
+const TARGETS_PER_STEP: usize = 8;
+
+/// Groups per task of [`WindowedSearch::matches`]: the 150 groups of a 30 × 40 grid in 5 tasks, so that
+/// the two chains of `vision::attention::match_sequence` share both cores even when one is longer.
+const GROUPS_PER_TASK: usize = 30;
 
 /// Mutual nearest neighbours between two grids of the same layout, `(a cell, b cell)` in `a` order.
 pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<(usize, usize)> {
@@ -72,100 +82,167 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
 /// (`[column, row]`, cell centres at integers); a cell expected nowhere (`None`) matches nothing. With a
 /// radius that covers the grid this is [`mutual_nearest_neighbours`].
 ///
-/// Stage 2 searches every other reference of the sequence around the same expected positions, so what
-/// depends only on the live grid and the windows is prepared once, in [`WindowedSearch::new`]: the tiles,
-/// their cells' windows and their live descriptors as matrices. [`WindowedSearch::matches`] then gathers
-/// the reference cells of each tile's union, multiplies, and reads each cell's own window of the product.
+/// Stage 2 searches every other reference of the sequence with the same live grid, so what depends only on
+/// it is prepared once, in [`WindowedSearch::new`]: the live grid in groups of [`GROUP`] cells of a row,
+/// each group's descriptors transposed so that one vector lane holds one cell. [`WindowedSearch::matches`]
+/// then takes one reference with its own expected positions and, per group, computes the products of its
+/// cells with the union of their windows straight from the reference's rows (no copy of the reference),
+/// and reads each cell's own window of them; the groups are shared out between threads.
 pub struct WindowedSearch {
-    live_cells: usize,
-    reference_cols: usize,
-    tiles: Vec<Tile>,
+    rows: usize,
+    cols: usize,
+    dim: usize,
+    groups: Vec<Group>,
 }
 
-/// Live cells searched together and the union of their windows.
-struct Tile {
-    /// Live cell indices, ascending, with their windows.
-    cells: Vec<(usize, Window)>,
-    union: Window,
-    /// Their descriptors, one row per cell.
-    live: DMatrix<f32>,
+/// Up to [`GROUP`] consecutive live cells of one row.
+struct Group {
+    /// The first cell's index; the group holds `first..first + len`.
+    first: usize,
+    len: usize,
+    /// `transposed[k * GROUP + lane]`: component `k` of cell `first + lane` (zero past `len`).
+    transposed: Vec<f32>,
 }
 
 impl WindowedSearch {
-    /// Prepares the search of `a`'s cells around `expected` (one per cell) in references laid out as `a`.
-    pub fn new(a: &DescriptorGrid, expected: &[Option<[f64; 2]>], radius: usize) -> Self {
-        assert_eq!(expected.len(), a.len(), "one expected position per live cell");
-        let windows: Vec<Option<Window>> =
-            expected.iter().map(|e| e.and_then(|p| Window::around(p, radius, a.rows(), a.cols()))).collect();
-        let mut tiles = Vec::new();
-        for tile_row in (0..a.rows()).step_by(TILE.0) {
-            for tile_col in (0..a.cols()).step_by(TILE.1) {
-                let cells: Vec<(usize, Window)> = (tile_row..(tile_row + TILE.0).min(a.rows()))
-                    .flat_map(|r| (tile_col..(tile_col + TILE.1).min(a.cols())).map(move |c| r * a.cols() + c))
-                    .filter_map(|i| windows[i].map(|w| (i, w)))
-                    .collect();
-                let Some(union) = cells.iter().map(|&(_, w)| w).reduce(Window::union) else { continue };
-                let descriptors: Vec<f32> = cells.iter().flat_map(|&(i, _)| a.cell(i).iter().copied()).collect();
-                let live = DMatrix::from_row_slice(cells.len(), a.dim(), &descriptors);
-                tiles.push(Tile { cells, union, live });
-            }
-        }
-        Self { live_cells: a.len(), reference_cols: a.cols(), tiles }
-    }
-
-    /// The mutual nearest neighbours `(live cell, reference cell)` with reference `b`, in live order;
-    /// `b` must have the live grid's layout.
-    pub fn matches(&self, b: &DescriptorGrid) -> Vec<(usize, usize)> {
-        assert_eq!((b.len(), b.cols()), (self.live_cells, self.reference_cols), "the live grid's layout");
-        let d = b.dim();
-        let mut best = Best::new(self.live_cells, b.len());
-        let (mut gathered, mut sim, mut by_target) = (Vec::new(), Vec::new(), Vec::new());
-        for tile in &self.tiles {
-            let union = tile.union;
-            let width = union.cols.1 - union.cols.0 + 1;
-            // The union's rows are runs of consecutive reference cells.
-            gathered.clear();
-            for row in union.rows.0..=union.rows.1 {
-                let first = row * b.cols() + union.cols.0;
-                gathered.extend_from_slice(&b.as_slice()[first * d..(first + width) * d]);
-            }
-            let (cells, targets) = (tile.cells.len(), gathered.len() / d);
-            // Union position t (row-major in the union) as a reference cell.
-            let reference_cell = |t: usize| (union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width;
-            // Row-major cells × targets (row k: cell k against the union, row-major in it), written through
-            // a strided view so that each cell's window is read as contiguous runs.
-            sim.resize(cells * targets, 0.0);
-            DMatrixViewMut::from_slice_with_strides_mut(&mut sim, cells, targets, targets, 1).gemm(
-                1.0,
-                &tile.live,
-                &DMatrixView::from_slice(&gathered, d, targets),
-                0.0,
-            );
-            // Per union cell, the tile cell it is nearest, among those whose window holds it.
-            by_target.clear();
-            by_target.resize(targets, (usize::MAX, f32::NEG_INFINITY));
-            for (k, (&(i, window), row)) in tile.cells.iter().zip(sim.chunks_exact(targets)).enumerate() {
-                let mut nearest = (usize::MAX, f32::NEG_INFINITY);
-                for r in window.rows.0..=window.rows.1 {
-                    let first = (r - union.rows.0) * width + window.cols.0 - union.cols.0;
-                    let run = first..first + window.cols.1 - window.cols.0 + 1;
-                    // Strictly greater: ties keep the lower index on both sides.
-                    for ((t, &v), mine) in row[run.clone()].iter().enumerate().zip(&mut by_target[run.clone()]) {
-                        if v > nearest.1 {
-                            nearest = (run.start + t, v);
-                        }
-                        if v > mine.1 {
-                            *mine = (k, v);
-                        }
+    /// Prepares the search of `a`'s cells in references laid out as `a`.
+    pub fn new(a: &DescriptorGrid) -> Self {
+        let d = a.dim();
+        let mut groups = Vec::new();
+        for row in 0..a.rows() {
+            for col in (0..a.cols()).step_by(GROUP) {
+                let (first, len) = (row * a.cols() + col, GROUP.min(a.cols() - col));
+                let mut transposed = vec![0.0; d * GROUP];
+                for lane in 0..len {
+                    for (k, &v) in a.cell(first + lane).iter().enumerate() {
+                        transposed[k * GROUP + lane] = v;
                     }
                 }
-                best.in_b[i] = (reference_cell(nearest.0), nearest.1);
-            }
-            for (t, &(k, v)) in by_target.iter().enumerate().filter(|(_, (k, _))| *k != usize::MAX) {
-                best.offer_in_a(reference_cell(t), tile.cells[k].0, v);
+                groups.push(Group { first, len, transposed });
             }
         }
+        Self { rows: a.rows(), cols: a.cols(), dim: d, groups }
+    }
+
+    /// The mutual nearest neighbours `(live cell, reference cell)` with reference `b` around `expected`
+    /// (one position per live cell, see the type's docs), in live order; `b` must have the live grid's
+    /// layout.
+    pub fn matches(&self, b: &DescriptorGrid, expected: &[Option<[f64; 2]>], radius: usize) -> Vec<(usize, usize)> {
+        assert_eq!((b.rows(), b.cols(), b.dim()), (self.rows, self.cols, self.dim), "the live grid's layout");
+        assert_eq!(expected.len(), self.rows * self.cols, "one expected position per live cell");
+        let windows: Vec<Option<Window>> =
+            expected.iter().map(|e| e.and_then(|p| Window::around(p, radius, self.rows, self.cols))).collect();
+        let parts: Vec<Best> = self
+            .groups
+            .par_chunks(GROUPS_PER_TASK)
+            .map(|groups| {
+                let mut best = Best::new(b.len(), b.len());
+                let mut scratch = Scratch::default();
+                for group in groups {
+                    self.search_group(group, &windows, b, &mut best, &mut scratch);
+                }
+                best
+            })
+            .collect();
+        let mut best = Best::new(b.len(), b.len());
+        for part in &parts {
+            best.merge(part);
+        }
         best.mutual()
+    }
+
+    /// One group against the union of its cells' windows in `b`, offered to `best`.
+    fn search_group(
+        &self,
+        group: &Group,
+        windows: &[Option<Window>],
+        b: &DescriptorGrid,
+        best: &mut Best,
+        scratch: &mut Scratch,
+    ) {
+        let cells = group.first..group.first + group.len;
+        let Some(union) = windows[cells.clone()].iter().flatten().copied().reduce(Window::union) else { return };
+        let width = union.cols.1 - union.cols.0 + 1;
+        let targets = width * (union.rows.1 - union.rows.0 + 1);
+        // Union position t (row-major in the union) as a reference cell.
+        let reference_cell = |t: usize| (union.rows.0 + t / width) * b.cols() + union.cols.0 + t % width;
+        // products[lane * targets + t]: the group's cell `lane` against union cell t, so that each cell's
+        // window is read as contiguous runs.
+        let Scratch { products, by_value, by_lane } = scratch;
+        products.resize(GROUP * targets, 0.0);
+        group_products(&group.transposed, &|t| b.cell(reference_cell(t)), targets, products);
+        // Per union cell, the group's cell it is nearest (lane, similarity), among those whose window holds it.
+        by_value.clear();
+        by_value.resize(targets, f32::NEG_INFINITY);
+        by_lane.clear();
+        by_lane.resize(targets, u32::MAX);
+        for (lane, window) in windows[cells].iter().enumerate() {
+            let Some(window) = window else { continue };
+            let lane_products = &products[lane * targets..(lane + 1) * targets];
+            let mut nearest = (usize::MAX, f32::NEG_INFINITY);
+            let lane_id = lane as u32;
+            for r in window.rows.0..=window.rows.1 {
+                let first = (r - union.rows.0) * width + window.cols.0 - union.cols.0;
+                let run = first..first + window.cols.1 - window.cols.0 + 1;
+                // Strictly greater: ties keep the lower index on both sides. Selects, not branches.
+                for (t, &v) in run.clone().zip(&lane_products[run.clone()]) {
+                    nearest = if v > nearest.1 { (t, v) } else { nearest };
+                }
+                for ((&v, best_value), best_lane) in
+                    lane_products[run.clone()].iter().zip(&mut by_value[run.clone()]).zip(&mut by_lane[run])
+                {
+                    let take = v > *best_value;
+                    *best_value = if take { v } else { *best_value };
+                    *best_lane = if take { lane_id } else { *best_lane };
+                }
+            }
+            best.in_b[group.first + lane] = (reference_cell(nearest.0), nearest.1);
+        }
+        for (t, (&lane, &v)) in
+            by_lane.iter().zip(by_value.iter()).enumerate().filter(|(_, (lane, _))| **lane != u32::MAX)
+        {
+            best.offer_in_a(reference_cell(t), group.first + lane as usize, v);
+        }
+    }
+}
+
+/// Buffers of [`WindowedSearch::search_group`], reused from group to group.
+#[derive(Default)]
+struct Scratch {
+    /// The group's products with the union of its windows, see [`group_products`].
+    products: Vec<f32>,
+    /// Per union cell, the largest product with a group cell whose window holds it, and that cell's lane.
+    by_value: Vec<f32>,
+    by_lane: Vec<u32>,
+}
+
+/// `products[lane * targets + t]` = the dot product of the group's cell `lane` (`transposed`, see
+/// [`Group`]) with `target(t)`, for `t < targets`. [`TARGETS_PER_STEP`] targets at a time, each with its own
+/// accumulator so that the multiply–adds do not wait on each other; the last step repeats its last target
+/// where fewer are left (taken one at a time, the few left over per row of a union took about 40 % of the
+/// kernel's time). Fused multiply–adds in a fixed order, so every build gives the same bits: on a CPU with
+/// AVX2 and FMA the same code runs compiled for it, 8 lanes wide (`multiversion` picks the build at run
+/// time); elsewhere `mul_add` is the C library's exact `fmaf`, slower but the same.
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn group_products<'a>(transposed: &[f32], target: &dyn Fn(usize) -> &'a [f32], targets: usize, products: &mut [f32]) {
+    let lanes = || transposed.chunks_exact(GROUP).map(|c| <&[f32; GROUP]>::try_from(c).expect("GROUP lanes"));
+    for first in (0..targets).step_by(TARGETS_PER_STEP) {
+        let b: [&[f32]; TARGETS_PER_STEP] = std::array::from_fn(|j| target((first + j).min(targets - 1)));
+        let mut acc = [[0.0f32; GROUP]; TARGETS_PER_STEP];
+        // One zip over the eight targets, so that the loop has no bounds checks.
+        let components = lanes().zip(b[0]).zip(b[1]).zip(b[2]).zip(b[3]).zip(b[4]).zip(b[5]).zip(b[6]).zip(b[7]);
+        for ((((((((a, &x0), &x1), &x2), &x3), &x4), &x5), &x6), &x7) in components {
+            for (acc, x) in acc.iter_mut().zip([x0, x1, x2, x3, x4, x5, x6, x7]) {
+                for lane in 0..GROUP {
+                    acc[lane] = a[lane].mul_add(x, acc[lane]);
+                }
+            }
+        }
+        for (j, acc) in acc.iter().enumerate().take(targets - first) {
+            for (lane, &v) in acc.iter().enumerate() {
+                products[lane * targets + first + j] = v;
+            }
+        }
     }
 }
 
@@ -359,7 +436,7 @@ mod tests {
             })
             .collect();
         assert!(truth.len() > 100, "{}", truth.len());
-        assert_eq!(WindowedSearch::new(&a, &expected, radius).matches(&b), truth);
+        assert_eq!(WindowedSearch::new(&a).matches(&b, &expected, radius), truth);
     }
 
     #[test]
@@ -378,7 +455,7 @@ mod tests {
             let (a, b) = (random_grid(rows, cols, 32, seed), random_grid(rows, cols, 32, seed + 10));
             let full = mutual_nearest_neighbours(&a, &b);
             assert!(!full.is_empty());
-            assert_eq!(WindowedSearch::new(&a, &identity(&a), rows.max(cols)).matches(&b), full);
+            assert_eq!(WindowedSearch::new(&a).matches(&b, &identity(&a), rows.max(cols)), full);
         }
     }
 
@@ -389,7 +466,7 @@ mod tests {
         // Expected where the shift puts them, with a window of one cell: every overlapping cell matches.
         let expected: Vec<Option<[f64; 2]>> =
             (0..a.len()).map(|i| Some([(i % 40) as f64 - 3.0 + 0.4, (i / 40) as f64 + 2.0 - 0.3])).collect();
-        let found = WindowedSearch::new(&a, &expected, 1).matches(&b);
+        let found = WindowedSearch::new(&a).matches(&b, &expected, 1);
         let truth: Vec<(usize, usize)> = (0..a.len())
             .filter_map(|i| {
                 let (r, c) = ((i / 40) as isize + 2, (i % 40) as isize - 3);
@@ -401,12 +478,12 @@ mod tests {
         let full = mutual_nearest_neighbours(&a, &b);
         assert!(truth.iter().all(|pair| full.contains(pair)));
         // A window that misses the true partner cannot match it; a cell expected nowhere matches nothing.
-        let found = WindowedSearch::new(&a, &identity(&a), 1).matches(&b);
+        let found = WindowedSearch::new(&a).matches(&b, &identity(&a), 1);
         assert!(found.iter().all(|&(i, j)| !truth.contains(&(i, j))), "{found:?}");
         let mut nowhere = expected.clone();
         nowhere[45] = None;
         nowhere[46] = Some([500.0, 2.0]);
-        let found = WindowedSearch::new(&a, &nowhere, 1).matches(&b);
+        let found = WindowedSearch::new(&a).matches(&b, &nowhere, 1);
         assert!(found.iter().all(|&(i, _)| i != 45 && i != 46));
         assert_eq!(found.len(), truth.len() - 2);
     }
