@@ -205,9 +205,10 @@ pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
     match params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)) {
         Some((radius, homography)) => {
             let chain = Chain { live, search: WindowedSearch::new(live), radius, params, from: homography };
-            let walk = |order: Vec<usize>| chain.walk(order.into_iter().map(|k| (k, references[k].borrow())));
-            let (before, after) =
-                rayon::join(|| walk((0..matched).rev().collect()), || walk((matched + 1..references.len()).collect()));
+            let walk = |order: &[usize]| chain.walk(order.iter().map(|&k| (k, references[k].borrow())).collect());
+            let (before, after): (Vec<usize>, Vec<usize>) =
+                ((0..matched).rev().collect(), (matched + 1..references.len()).collect());
+            let (before, after) = rayon::join(|| walk(&before), || walk(&after));
             for (k, m) in before.into_iter().chain(after) {
                 found[k] = m;
             }
@@ -239,10 +240,7 @@ struct Chain<'a> {
 impl Chain<'_> {
     /// Matches `references` (position in the sequence, grid) in order, each in windows placed by the last
     /// homography verified before it; `None` for a grid of another layout.
-    fn walk<'g>(
-        &self,
-        references: impl Iterator<Item = (usize, &'g DescriptorGrid)>,
-    ) -> Vec<(usize, Option<ReferenceMatch>)> {
+    fn walk(&self, references: Vec<(usize, &DescriptorGrid)>) -> Vec<(usize, Option<ReferenceMatch>)> {
         let windowed = AttentionParams {
             ransac: RansacConfig { max_iterations: self.params.window_ransac_samples, ..self.params.ransac },
             ..*self.params
@@ -250,6 +248,7 @@ impl Chain<'_> {
         let live = self.live;
         let mut homography = self.from;
         references
+            .into_iter()
             .map(|(k, r)| {
                 if !r.same_layout(live) {
                     return (k, None);
@@ -392,17 +391,10 @@ mod tests {
     #[test]
     fn the_other_references_are_searched_near_where_the_matched_one_puts_the_live_cells() {
         let (rows, cols) = (12, 16);
-        let fresh = rows * cols + 1;
-        let live = grid(rows, cols, |r, c| r * cols + c);
-        // Live cell (r, c) shows up at (r, c + shift) of a reference.
-        let shifted = |shift: isize| {
-            grid(rows, cols, move |r, c| {
-                let source = c as isize - shift;
-                if (0..cols as isize).contains(&source) { r * cols + source as usize } else { fresh }
-            })
-        };
+        let live = live_of(rows, cols);
+        let shifted = |shift| shifted_view(rows, cols, shift);
         // The matched reference (position 1) and another frame agree; the third is 8 cells off what the
-        // matched one predicts, beyond the 6-cell window.
+        // matched one predicts, beyond the 4-cell window.
         let sequence = [shifted(2), shifted(2), shifted(-6)];
         let windowed: Vec<ReferenceMatch> =
             match_sequence(&live, &sequence, 1, &AttentionParams::default()).into_iter().flatten().collect();

@@ -12,12 +12,12 @@
 //!   grouping. A 4-cell window computes about a tenth of the products. The kernel replaced one GEMM per
 //!   6 × 8 tile (nalgebra), which multiplied each cell by a union about twice its window after copying the
 //!   union out and packing it: 20 windowed references of `benches/pipeline.rs` took 20.7–22.6 ms with the
-//!   GEMM at 6 cells and 15.5–16.9 ms with the kernel at 4 (the kernel alone, at 6 cells, 22.9 ms).
+//!   GEMM at 6 cells and 15.5–16.9 ms with the kernel at 4 (benches/README.md, fourteenth session).
 //!
-//! Ties go to the lower index on both sides, as a plain argmax would. After its GEMM, each form finds the
-//! best partners of both sides in one pass over the products it needs (the whole block, or each cell's
+//! Ties go to the lower index on both sides, as a plain argmax would. After its products, each form finds
+//! the best partners of both sides in one pass over the products it needs (the whole block, or each cell's
 //! window as contiguous runs) instead of offering every product to both sides' running best; that halved
-//! the time spent after the GEMM (one reference on one core, `benches/pipeline.rs`'s frames: windowed
+//! the time spent after the products when both forms used GEMMs (one reference on one core, `benches/pipeline.rs`'s frames: windowed
 //! 2.3–2.8 → 1.6–2.1 ms, full 5.7–7.2 → 4.9–6.6 ms).
 
 use nalgebra::DMatrix;
@@ -32,7 +32,8 @@ const FULL_SEARCH_CHUNK: usize = 300;
 /// the product kernel ([`group_products`]; 8 lanes are one AVX2 register).
 const GROUP: usize = 8;
 
-/// Reference cells per step of [`group_products`]: four accumulators of [`GROUP`] lanes each.
+/// Reference cells per step of [`group_products`], one accumulator of [`GROUP`] lanes each (the kernel's
+/// loop is written for eight).
 const TARGETS_PER_STEP: usize = 8;
 
 /// Groups per task of [`WindowedSearch::matches`]: the 150 groups of a 30 × 40 grid in 5 tasks, so that
