@@ -7,7 +7,7 @@
 //! * [`WindowedSearch`] compares a live cell only with the reference cells within a
 //!   window around where it is expected (the "spatial window around the expected position"). The
 //!   live grid is cut into groups of 8 cells of a row; each group's products with the union of its cells'
-//!   windows come from a small kernel of its own ([`group_products`]) that reads the reference in place,
+//!   windows come from a small kernel of its own (`group_products`) that reads the reference in place,
 //!   and the products outside a cell's own window are ignored, so the result does not depend on the
 //!   grouping. A 4-cell window computes about a tenth of the products. The kernel replaced one GEMM per
 //!   6 × 8 tile (nalgebra), which multiplied each cell by a union about twice its window after copying the
@@ -84,7 +84,7 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
 /// radius that covers the grid this is [`mutual_nearest_neighbours`].
 ///
 /// Stage 2 searches every other reference of the sequence with the same live grid, so what depends only on
-/// it is prepared once, in [`WindowedSearch::new`]: the live grid in groups of [`GROUP`] cells of a row,
+/// it is prepared once, in [`WindowedSearch::new`]: the live grid in groups of 8 cells of a row,
 /// each group's descriptors transposed so that one vector lane holds one cell. [`WindowedSearch::matches`]
 /// then takes one reference with its own expected positions and, per group, computes the products of its
 /// cells with the union of their windows straight from the reference's rows (no copy of the reference),
