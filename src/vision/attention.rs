@@ -201,26 +201,25 @@ pub fn match_sequence<G: Borrow<DescriptorGrid> + Sync>(
 ) -> Vec<Option<ReferenceMatch>> {
     let usable = |r: &DescriptorGrid| r.same_layout(live);
     let anchor = references.get(matched).map(G::borrow).filter(|r| usable(r)).map(|r| match_reference(live, r, params));
-    let mut found: Vec<Option<ReferenceMatch>> = (0..references.len()).map(|_| None).collect();
-    match params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)) {
-        Some((radius, homography)) => {
-            let chain = Chain { live, search: WindowedSearch::new(live), radius, params, from: homography };
-            let walk = |order: &[usize]| chain.walk(order.iter().map(|&k| (k, references[k].borrow())).collect());
-            let (before, after): (Vec<usize>, Vec<usize>) =
-                ((0..matched).rev().collect(), (matched + 1..references.len()).collect());
-            let (before, after) = rayon::join(|| walk(&before), || walk(&after));
-            for (k, m) in before.into_iter().chain(after) {
-                found[k] = m;
+    let mut found: Vec<Option<ReferenceMatch>> =
+        match params.search_radius_cells.zip(anchor.as_ref().and_then(|m| m.homography)) {
+            Some((radius, homography)) => {
+                let chain = Chain { live, search: WindowedSearch::new(live), radius, params, from: homography };
+                // Nearest first on both sides; the matched reference's own slot is filled below.
+                let before: Vec<&DescriptorGrid> = references[..matched].iter().rev().map(G::borrow).collect();
+                let after: Vec<&DescriptorGrid> = references[matched + 1..].iter().map(G::borrow).collect();
+                let (before, after) = rayon::join(|| chain.walk(&before), || chain.walk(&after));
+                before.into_iter().rev().chain([None]).chain(after).collect()
             }
-        }
-        None => {
-            let searched = references.par_iter().enumerate().map(|(k, r)| {
-                let r = r.borrow();
-                (k != matched && usable(r)).then(|| match_reference(live, r, params))
-            });
-            found = searched.collect();
-        }
-    }
+            None => references
+                .par_iter()
+                .enumerate()
+                .map(|(k, r)| {
+                    let r = r.borrow();
+                    (k != matched && usable(r)).then(|| match_reference(live, r, params))
+                })
+                .collect(),
+        };
     if let Some(slot) = found.get_mut(matched) {
         *slot = anchor;
     }
@@ -238,9 +237,9 @@ struct Chain<'a> {
 }
 
 impl Chain<'_> {
-    /// Matches `references` (position in the sequence, grid) in order, each in windows placed by the last
-    /// homography verified before it; `None` for a grid of another layout.
-    fn walk(&self, references: Vec<(usize, &DescriptorGrid)>) -> Vec<(usize, Option<ReferenceMatch>)> {
+    /// Matches `references` in order, each in windows placed by the last homography verified before it;
+    /// `None` for a grid of another layout.
+    fn walk(&self, references: &[&DescriptorGrid]) -> Vec<Option<ReferenceMatch>> {
         let windowed = AttentionParams {
             ransac: RansacConfig { max_iterations: self.params.window_ransac_samples, ..self.params.ransac },
             ..*self.params
@@ -248,16 +247,16 @@ impl Chain<'_> {
         let live = self.live;
         let mut homography = self.from;
         references
-            .into_iter()
-            .map(|(k, r)| {
+            .iter()
+            .map(|r| {
                 if !r.same_layout(live) {
-                    return (k, None);
+                    return None;
                 }
                 let expected: Vec<Option<[f64; 2]>> =
                     (0..live.len()).map(|i| homography.apply(live.centre(i)).map(|p| live.grid_position(p))).collect();
                 let found = verify(live, r, self.search.matches(r, &expected, self.radius), &windowed);
                 homography = found.homography.unwrap_or(homography);
-                (k, Some(found))
+                Some(found)
             })
             .collect()
     }

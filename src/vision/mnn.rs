@@ -53,8 +53,7 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
     // index out of bounds (test below). The columns are split across threads (the window of the other
     // references waits for this one search).
     let am = DMatrix::from_row_slice(n, d, a.as_slice());
-    let parts: Vec<Best> = b
-        .as_slice()
+    b.as_slice()
         .par_chunks(FULL_SEARCH_CHUNK * d)
         .enumerate()
         .map(|(chunk, values)| {
@@ -70,12 +69,8 @@ pub fn mutual_nearest_neighbours(a: &DescriptorGrid, b: &DescriptorGrid) -> Vec<
             }
             best
         })
-        .collect();
-    let mut best = Best::new(n, m);
-    for part in &parts {
-        best.merge(part);
-    }
-    best.mutual()
+        .reduce(|| Best::new(n, m), Best::merged)
+        .mutual()
 }
 
 /// Mutual nearest neighbours where live cell `i` of `a` may only match the cells of a reference within
@@ -133,8 +128,7 @@ impl WindowedSearch {
         assert_eq!(expected.len(), self.rows * self.cols, "one expected position per live cell");
         let windows: Vec<Option<Window>> =
             expected.iter().map(|e| e.and_then(|p| Window::around(p, radius, self.rows, self.cols))).collect();
-        let parts: Vec<Best> = self
-            .groups
+        self.groups
             .par_chunks(GROUPS_PER_TASK)
             .map(|groups| {
                 let mut best = Best::new(b.len(), b.len());
@@ -144,12 +138,8 @@ impl WindowedSearch {
                 }
                 best
             })
-            .collect();
-        let mut best = Best::new(b.len(), b.len());
-        for part in &parts {
-            best.merge(part);
-        }
-        best.mutual()
+            .reduce(|| Best::new(b.len(), b.len()), Best::merged)
+            .mutual()
     }
 
     /// One group against the union of its cells' windows in `b`, offered to `best`.
@@ -334,8 +324,9 @@ impl Best {
         }
     }
 
-    /// Takes in what another search over other `b` cells found.
-    fn merge(&mut self, other: &Self) {
+    /// This search and another over other cells as one; the order does not matter (ties go to the lower
+    /// index whichever search found them), so partial searches can be combined in any order.
+    fn merged(mut self, other: Self) -> Self {
         for (i, &(j, v)) in other.in_b.iter().enumerate() {
             if j != usize::MAX {
                 self.offer_in_b(i, j, v);
@@ -346,6 +337,7 @@ impl Best {
                 *mine = *theirs;
             }
         }
+        self
     }
 
     /// Pairs that are each other's best, in `a` order.
