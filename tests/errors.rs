@@ -249,3 +249,89 @@ async fn bad_input_is_refused_and_nothing_changes(backend: Backend) {
 }
 
 on_both_backends!(bad_input_is_refused_and_nothing_changes);
+
+/// A multipart request of `parts` (name, bytes) for `path`, as raw HTTP/1.1.
+fn raw_form(path: &str, parts: &[(&str, &[u8])]) -> Vec<u8> {
+    let boundary = "raw-form-boundary";
+    let mut body = Vec::new();
+    for (name, bytes) in parts {
+        body.extend_from_slice(
+            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes(),
+        );
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    let mut request = format!(
+        "POST {path} HTTP/1.1\r\nHost: localhost\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    )
+    .into_bytes();
+    request.extend_from_slice(&body);
+    request
+}
+
+/// Writes `request` on an open connection while reading its response (a
+/// refusal may come before the upload ends); the status, the body, and
+/// whether the whole request could be written.
+async fn exchange(stream: &mut tokio::net::TcpStream, request: &[u8]) -> (u16, String, std::io::Result<()>) {
+    use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt};
+    let (reader, mut writer) = stream.split();
+    let write = writer.write_all(request);
+    let read = async {
+        let mut reader = tokio::io::BufReader::new(reader);
+        let (mut status, mut length) = (0, 0);
+        loop {
+            let mut line = String::new();
+            reader.read_line(&mut line).await.expect("the response is readable");
+            assert!(!line.is_empty(), "the server closed the connection without (the rest of) a response");
+            let line = line.trim_end();
+            if line.is_empty() {
+                break;
+            }
+            if let Some(code) = line.strip_prefix("HTTP/1.1 ") {
+                status = code[..3].parse().unwrap();
+            } else if let Some((name, value)) = line.split_once(':') {
+                if name.eq_ignore_ascii_case("content-length") {
+                    length = value.trim().parse().unwrap();
+                }
+            }
+        }
+        let mut body = vec![0; length];
+        reader.read_exact(&mut body).await.expect("the response body is readable");
+        (status, String::from_utf8(body).unwrap())
+    };
+    let (written, (status, body)) = tokio::join!(write, read);
+    (status, body, written)
+}
+
+/// A form refused on its first part while its large image is still being
+/// uploaded: the client can send it all, reads the refusal with its reason,
+/// and the same connection serves the next request.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_form_refused_early_is_read_to_its_end_and_the_connection_stays_open() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    let image = vec![0u8; 8 << 20];
+    let address = server.http.trim_start_matches("http://");
+    let mut connection = tokio::net::TcpStream::connect(address).await.unwrap();
+
+    let detection = raw_form("/v1/sites/lab/detect", &[("metadata", b"{not json"), ("image", &image)]);
+    let (status, body, written) = exchange(&mut connection, &detection).await;
+    assert_eq!(status, 400, "{body}");
+    assert!(body.contains("not valid detection JSON"), "{body}");
+    written.expect("the whole detection upload is read");
+
+    let registration = raw_form("/v1/sites/lab/references", &[("thumbnail", &image), ("image", &image)]);
+    let (status, body, written) = exchange(&mut connection, &registration).await;
+    assert_eq!(status, 400, "{body}");
+    assert!(body.contains("unexpected part `thumbnail`"), "{body}");
+    written.expect("the whole registration upload is read");
+
+    let health = b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n";
+    let (status, body, written) = exchange(&mut connection, health).await;
+    assert_eq!(status, 200, "{body}");
+    written.unwrap();
+    server.stop().await;
+}

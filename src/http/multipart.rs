@@ -1,6 +1,13 @@
 //! Reading registration forms: a JSON `metadata` part and an `image` part,
 //! once for a single registration, repeated (in that order) for a batch; and
 //! detection forms (a detection `metadata` part and the live `image`).
+//!
+//! A form refused part-way is read to its end before the refusal is sent
+//! (`discard_rest`): a client still uploading its image would otherwise find
+//! the connection closed under it, with unread bytes in the server's buffer, and
+//! the kernel's reset can reach it before the response does, so it sees a
+//! broken pipe instead of the reason. The body limit and the request time
+//! limit bound what is read this way.
 
 use axum::extract::Multipart;
 use axum::extract::multipart::Field;
@@ -42,12 +49,32 @@ fn input(metadata: RegisterMetadataDto, image: Bytes) -> RegisterInput {
 /// Largest `metadata` part, bytes.
 const MAX_METADATA_BYTES: usize = 64 * 1024;
 
+/// Reads and drops what is left of a form, stopping at the first fault of the
+/// body itself (past its limit, cut off, malformed).
+async fn discard_rest(form: &mut Multipart) {
+    while let Ok(Some(mut field)) = form.next_field().await {
+        while let Ok(Some(_)) = field.chunk().await {}
+    }
+}
+
 /// Reads the items of a registration form, calling `each` as every
 /// (metadata, image) pair completes. A structural fault (unknown part, an
 /// image without metadata, a missing last image) fails the whole form; a bad
 /// metadata JSON is handed to `each` as that item's error.
-pub async fn read_items<F, Fut>(
-    mut form: Multipart,
+pub async fn read_items<F, Fut>(mut form: Multipart, image_limit: usize, body_limit: usize, each: F) -> Result<usize>
+where
+    F: FnMut(Result<RegisterInput>) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    let read = read_items_from(&mut form, image_limit, body_limit, each).await;
+    if read.is_err() {
+        discard_rest(&mut form).await;
+    }
+    read
+}
+
+async fn read_items_from<F, Fut>(
+    form: &mut Multipart,
     image_limit: usize,
     body_limit: usize,
     mut each: F,
@@ -101,6 +128,14 @@ where
 
 /// Reads a detection form: one `metadata` part (detection JSON), then one `image` part.
 pub async fn read_detection(mut form: Multipart, image_limit: usize, body_limit: usize) -> Result<DetectInput> {
+    let read = read_detection_from(&mut form, image_limit, body_limit).await;
+    if read.is_err() {
+        discard_rest(&mut form).await;
+    }
+    read
+}
+
+async fn read_detection_from(form: &mut Multipart, image_limit: usize, body_limit: usize) -> Result<DetectInput> {
     let mut metadata: Option<DetectMetadataDto> = None;
     let mut image: Option<Bytes> = None;
     while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, body_limit))? {
