@@ -10,7 +10,7 @@
 //!
 //! ```text
 //! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05]
-//! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors] [--variational 5] [--max 3]
+//! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors|oracle] [--variational 5] [--max 3]
 //! ```
 //!
 //! `--generate` renders one live run of `--frames` frames per domain with the simulator's default (`paper`)
@@ -19,13 +19,13 @@
 //! that the first measurements used.
 //!
 //! Other knobs: `--stride`, `--iterations`, `--blur`, `--finest`, `--min-gradient`, `--propagation`,
-//! `--tau-texture`, `--png DIR` (live | warped reference | EPE×10 | uncertainty per frame).
+//! `--tau-texture`, `--global-radius`, `--png DIR` (live | warped reference | EPE×10 | uncertainty per frame).
 //!
 //! Priors come from SLAM poses and the camera mounting only (the service has no live depth): `plane` is
 //! the homography of a fronto-parallel plane 3 m ahead, `floor` that of the floor, `refit` a RANSAC
 //! homography on the confident correspondences of a first prior-less pass; `descriptors` is what the service
 //! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
-//! `match_reference`).
+//! `match_reference`); `oracle` is a bound for comparison, the homography fitted to the ground-truth flow.
 
 use changedet::domain::Pose;
 use changedet::index::{PairingParams, SiteMap};
@@ -55,6 +55,9 @@ enum Prior {
     /// The service's own prior: the RANSAC homography of the patch-descriptor matches (shipped descriptor
     /// model, `inference.descriptor_model`; needs `ORT_DYLIB_PATH`, as `make` sets it).
     Descriptors,
+    /// A bound, not a prior the service could have: the RANSAC homography of the ground-truth flow itself
+    /// (static valid pixels, 1 px threshold), what the best single homography prior would give.
+    Oracle,
 }
 
 struct Args {
@@ -97,7 +100,10 @@ fn parse() -> Res<Args> {
                     "floor" => Prior::Floor,
                     "refit" => Prior::Refit,
                     "descriptors" => Prior::Descriptors,
-                    other => return Err(format!("--prior none|plane|floor|refit|descriptors, not {other}").into()),
+                    "oracle" => Prior::Oracle,
+                    other => {
+                        return Err(format!("--prior none|plane|floor|refit|descriptors|oracle, not {other}").into());
+                    }
                 }
             }
             "--png" => a.png = Some(v()?.into()),
@@ -109,6 +115,7 @@ fn parse() -> Res<Args> {
             "--tau-texture" => a.unc.tau_texture = v()?.parse()?,
             "--blur" => a.dis.blur_sigma = v()?.parse()?,
             "--finest" => a.dis.finest_level = v()?.parse()?,
+            "--global-radius" => a.dis.global_search_radius = v()?.parse()?,
             other => return Err(format!("unknown argument {other}").into()),
         }
     }
@@ -146,7 +153,7 @@ fn pose_prior(camera: &Camera, kind: Prior, live: Pose2, reference: Pose2) -> Op
         for i in 0..5 {
             let u = w * (0.1 + 0.2 * i as f32);
             let (v, depth) = match kind {
-                Prior::None | Prior::Refit | Prior::Descriptors => return None,
+                Prior::None | Prior::Refit | Prior::Descriptors | Prior::Oracle => return None,
                 Prior::Plane => (h * (0.1 + 0.2 * j as f32), 3.0),
                 Prior::Floor => {
                     // Rows below the horizon; the ray parameter of `ray_dir` is camera depth.
@@ -178,6 +185,21 @@ fn descriptor_prior(
     };
     let params = changedet::vision::attention::AttentionParams::default();
     Ok(changedet::vision::attention::match_reference(&describe(live)?, &describe(reference)?, &params).homography)
+}
+
+/// The RANSAC homography (1 px threshold) of the ground-truth flow on every 8th static valid pixel.
+fn oracle_prior(gt: &sim::Flow, changed: Option<&image::GrayImage>, w: usize) -> Option<Homography> {
+    let m: Vec<Correspondence> = (0..gt.flow.len())
+        .step_by(8)
+        .filter(|&i| gt.valid[i] && changed.is_none_or(|c| c.as_raw()[i] == 0))
+        .map(|i| {
+            let from = [(i % w) as f64, (i / w) as f64];
+            let f = gt.flow[i];
+            Correspondence { from, to: [from[0] + f64::from(f[0]), from[1] + f64::from(f[1])] }
+        })
+        .collect();
+    let cfg = changedet::vision::RansacConfig { inlier_threshold_px: 1.0, ..Default::default() };
+    changedet::vision::ransac::estimate_homography(&m, &cfg).ok().map(|r| r.model)
 }
 
 /// Homography from the confident correspondences (uncertainty < 0.3, every 8th pixel) of a first pass.
@@ -301,9 +323,10 @@ fn main() -> Res<()> {
             let gt =
                 sim::ground_truth_flow(&camera, &ds.depth_m(live)?, live.pose, &ds.depth_m(reference)?, reference.pose);
             let mask = ds.mask(live)?;
-            let prior = match &descriptor {
-                Some(model) => descriptor_prior(model, &ds, live, reference)?,
-                None => pose_prior(&camera, a.prior, live.slam_pose, reference.slam_pose),
+            let prior = match (&descriptor, a.prior) {
+                (Some(model), _) => descriptor_prior(model, &ds, live, reference)?,
+                (None, Prior::Oracle) => oracle_prior(&gt, mask.as_ref(), w),
+                (None, kind) => pose_prior(&camera, kind, live.slam_pose, reference.slam_pose),
             };
             let t = Instant::now();
             let mut al = align(&lg, &rg, prior.as_ref(), &a.dis, &a.unc)?;
