@@ -49,12 +49,16 @@ fn input(metadata: RegisterMetadataDto, image: Bytes) -> RegisterInput {
 /// Largest `metadata` part, bytes.
 const MAX_METADATA_BYTES: usize = 64 * 1024;
 
-/// Reads and drops what is left of a form, stopping at the first fault of the
-/// body itself (past its limit, cut off, malformed).
-async fn discard_rest(form: &mut Multipart) {
-    while let Ok(Some(mut field)) = form.next_field().await {
-        while let Ok(Some(_)) = field.chunk().await {}
+/// `read`, after reading and dropping what is left of the form when it is a
+/// refusal, stopping at the first fault of the body itself (past its limit,
+/// cut off, malformed).
+async fn discard_rest<T>(form: &mut Multipart, read: Result<T>) -> Result<T> {
+    if read.is_err() {
+        while let Ok(Some(mut field)) = form.next_field().await {
+            while let Ok(Some(_)) = field.chunk().await {}
+        }
     }
+    read
 }
 
 /// Reads the items of a registration form, calling `each` as every
@@ -67,10 +71,7 @@ where
     Fut: std::future::Future<Output = ()>,
 {
     let read = read_items_from(&mut form, image_limit, body_limit, each).await;
-    if read.is_err() {
-        discard_rest(&mut form).await;
-    }
-    read
+    discard_rest(&mut form, read).await
 }
 
 async fn read_items_from<F, Fut>(
@@ -129,10 +130,7 @@ where
 /// Reads a detection form: one `metadata` part (detection JSON), then one `image` part.
 pub async fn read_detection(mut form: Multipart, image_limit: usize, body_limit: usize) -> Result<DetectInput> {
     let read = read_detection_from(&mut form, image_limit, body_limit).await;
-    if read.is_err() {
-        discard_rest(&mut form).await;
-    }
-    read
+    discard_rest(&mut form, read).await
 }
 
 async fn read_detection_from(form: &mut Multipart, image_limit: usize, body_limit: usize) -> Result<DetectInput> {
