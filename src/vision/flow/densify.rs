@@ -93,31 +93,61 @@ pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_swe
 }
 
 /// Dense flow on the target grid from the refined patches.
+///
+/// Each output row gathers the rows of patches that cover it, patch by patch: a patch's displacement is the
+/// same for all its pixels, so are its bilinear weights, and its row segment is read straight from two rows
+/// of the source (as [`super::patch`] samples a patch) instead of locating and clamping four taps per pixel
+/// and patch. Every pixel still adds its patches in the same order, row of patches first.
 pub(super) fn densify(target: &GrayImage, source: &GrayImage, grid: &PatchGrid<'_>) -> FlowField {
     let (w, h) = (target.width(), target.height());
-    let cols: Vec<_> = (0..w).map(|x| covering(grid.xs, grid.p, x)).collect();
     let nx = grid.xs.len();
     let mut out = vec![[0.0f32; 2]; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let ry = covering(grid.ys, grid.p, y);
         let trow = target.row(y);
-        for (x, o) in row.iter_mut().enumerate() {
-            let (mut sx, mut sy, mut sw) = (0.0f32, 0.0f32, 0.0f32);
-            for iy in ry.clone() {
-                for ix in cols[x].clone() {
-                    let pf = &grid.patches[iy * nx + ix];
-                    let s = source.sample_clamped(x as f32 + pf.u[0], y as f32 + pf.u[1]);
-                    let d = 255.0 * ((s - pf.mean_s) - (trow[x] - pf.mean_t));
-                    let wgt = (pf.confidence + 0.05) / d.abs().max(1.0);
-                    sx += wgt * pf.u[0];
-                    sy += wgt * pf.u[1];
-                    sw += wgt;
-                }
+        let mut sums = vec![[0.0f32; 3]; w];
+        for iy in covering(grid.ys, grid.p, y) {
+            for (ix, &ox) in grid.xs.iter().enumerate() {
+                let end = (ox + grid.p).min(w);
+                add_patch(source, y, ox, &grid.patches[iy * nx + ix], &trow[ox..end], &mut sums[ox..end]);
             }
+        }
+        for (o, [sx, sy, sw]) in row.iter_mut().zip(sums) {
             *o = if sw > 0.0 { [sx / sw, sy / sw] } else { [0.0, 0.0] };
         }
     });
     Image::from_vec(w, h, out).expect("same size")
+}
+
+/// Adds patch `pf`'s weighted displacement to the pixels `left ..` of row `y` (`target` holds their values,
+/// `sums` their running `[Σ w·u, Σ w·v, Σ w]`): the weight is the patch's texture confidence over the
+/// mean-normalised difference that its displacement leaves at each pixel.
+fn add_patch(source: &GrayImage, y: usize, left: usize, pf: &PatchFlow, target: &[f32], sums: &mut [[f32; 3]]) {
+    let add = |sum: &mut [f32; 3], s: f32, t: f32| {
+        let d = 255.0 * ((s - pf.mean_s) - (t - pf.mean_t));
+        let wgt = (pf.confidence + 0.05) / d.abs().max(1.0);
+        *sum = [sum[0] + wgt * pf.u[0], sum[1] + wgt * pf.u[1], sum[2] + wgt];
+    };
+    let (shift_x, shift_y) = (pf.u[0].floor(), pf.u[1].floor());
+    let (sx0, sy0) = (left as f32 + shift_x, y as f32 + shift_y);
+    let n = target.len();
+    let inside_x = sx0 >= 0.0 && sx0 + n as f32 <= source.width() as f32 - 1.0;
+    let inside_y = sy0 >= 0.0 && sy0 + 1.0 <= source.height() as f32 - 1.0;
+    if inside_x && inside_y {
+        let (fx, fy) = (pf.u[0] - shift_x, pf.u[1] - shift_y);
+        let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+        let (sx0, sy0) = (sx0 as usize, sy0 as usize);
+        let upper = &source.row(sy0)[sx0..=sx0 + n];
+        let lower = &source.row(sy0 + 1)[sx0..=sx0 + n];
+        for (x, (sum, &t)) in sums.iter_mut().zip(target).enumerate() {
+            let s =
+                upper[x] * weights[0] + upper[x + 1] * weights[1] + lower[x] * weights[2] + lower[x + 1] * weights[3];
+            add(sum, s, t);
+        }
+    } else {
+        for (x, (sum, &t)) in sums.iter_mut().zip(target).enumerate() {
+            add(sum, source.sample_clamped((left + x) as f32 + pf.u[0], y as f32 + pf.u[1]), t);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -152,6 +182,49 @@ mod tests {
         let mut untouched = vec![patch([40.0, 30.0], 0.0); nx * ny];
         propagate(&mut untouched, nx, ny, 0);
         assert!(untouched.iter().all(|p| p.u == [40.0, 30.0]));
+    }
+
+    /// The row-segment reads give every pixel the flow of the per-pixel definition: the average of its
+    /// covering patches' displacements, each weighted by its confidence over the mean-normalised difference
+    /// that it leaves at that pixel, the source sampled bilinearly with clamping; patches reaching past the
+    /// source's borders included.
+    #[test]
+    fn densify_averages_the_covering_patches_as_each_pixel_defines_it() {
+        let (w, h, p) = (37, 29, 8);
+        let image = |phase: f32| {
+            GrayImage::from_fn(w, h, |x, y| 0.5 + 0.4 * ((x as f32 * 0.37 + phase).sin() * (y as f32 * 0.23).cos()))
+        };
+        let (target, source) = (image(0.0), image(0.9));
+        let (xs, ys) = (super::super::patch::axis_origins(w, p, 4), super::super::patch::axis_origins(h, p, 4));
+        let patches: Vec<PatchFlow> = (0..xs.len() * ys.len())
+            .map(|i| PatchFlow {
+                u: [(i as f32 * 0.77).sin() * 6.0, (i as f32 * 0.31).cos() * 5.0],
+                mean_t: 0.5,
+                mean_s: 0.45 + 0.001 * i as f32,
+                confidence: (i % 5) as f32 / 5.0,
+                residual: 0.0,
+            })
+            .collect();
+        let flow = densify(&target, &source, &PatchGrid { xs: &xs, ys: &ys, p, patches: &patches });
+        for y in 0..h {
+            for x in 0..w {
+                let (mut sx, mut sy, mut sw) = (0.0f32, 0.0f32, 0.0f32);
+                for iy in covering(&ys, p, y) {
+                    for ix in covering(&xs, p, x) {
+                        let pf = &patches[iy * xs.len() + ix];
+                        let s = source.sample_clamped(x as f32 + pf.u[0], y as f32 + pf.u[1]);
+                        let d = 255.0 * ((s - pf.mean_s) - (target.get(x, y) - pf.mean_t));
+                        let wgt = (pf.confidence + 0.05) / d.abs().max(1.0);
+                        (sx, sy, sw) = (sx + wgt * pf.u[0], sy + wgt * pf.u[1], sw + wgt);
+                    }
+                }
+                let (want, got) = ([sx / sw, sy / sw], flow.get(x, y));
+                assert!(
+                    (want[0] - got[0]).abs() < 1e-3 && (want[1] - got[1]).abs() < 1e-3,
+                    "({x},{y}): {got:?}, want {want:?}"
+                );
+            }
+        }
     }
 
     /// A textured patch whose fit leaves a large residual (an occlusion, a texture locked one period off)

@@ -31,22 +31,53 @@ fn correlation(ts: f32, ss: f32, st: f32) -> Option<f32> {
     (den > 1e-12).then(|| st / den)
 }
 
+/// Sums of squares over rectangles in constant time (a summed-area table).
+struct Energy {
+    width: usize,
+    table: Vec<f64>,
+}
+
+impl Energy {
+    fn of(img: &GrayImage) -> Self {
+        let (w, h) = (img.width(), img.height());
+        let mut table = vec![0.0f64; (w + 1) * (h + 1)];
+        for y in 0..h {
+            let mut row = 0.0f64;
+            for (x, &v) in img.row(y).iter().enumerate() {
+                row += f64::from(v) * f64::from(v);
+                table[(y + 1) * (w + 1) + x + 1] = table[y * (w + 1) + x + 1] + row;
+            }
+        }
+        Self { width: w + 1, table }
+    }
+
+    /// `Σ v²` over `[x0, x1) × [y0, y1)`.
+    fn sum(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> f32 {
+        let at = |x: usize, y: usize| self.table[y * self.width + x];
+        (at(x1, y1) - at(x0, y1) - at(x1, y0) + at(x0, y0)) as f32
+    }
+}
+
 /// The gradient-magnitude images of a target and a source at one (coarse) pyramid level.
 pub(super) struct Edges {
     target: GrayImage,
     source: GrayImage,
+    target_energy: Energy,
+    source_energy: Energy,
 }
 
 impl Edges {
     /// Edges of both images; they must have the same size.
     pub fn new(target: &GrayImage, source: &GrayImage) -> Self {
         let (target, source) = rayon::join(|| edges(target), || edges(source));
-        Self { target, source }
+        let (target_energy, source_energy) = (Energy::of(&target), Energy::of(&source));
+        Self { target, source, target_energy, source_energy }
     }
 
     /// Integer translation `d` (within `±radius` pixels) maximising the normalised correlation of
     /// `target(x)` and `source(x + d)` over their overlap, which must cover at least half of the image;
-    /// `None` when no shift qualifies or the images carry no edges.
+    /// `None` when no shift qualifies or the images carry no edges. Each shift costs one dot product per
+    /// row; the two energies of its overlap come from summed-area tables.
     pub fn best_translation(&self, radius: usize) -> Option<[f32; 2]> {
         let (t, s) = (&self.target, &self.source);
         let (w, h) = (t.width() as isize, t.height() as isize);
@@ -60,16 +91,16 @@ impl Edges {
                 if (x1 - x0) * (y1 - y0) * 2 < w * h {
                     return None;
                 }
-                let (mut ts, mut ss, mut st) = (0.0f32, 0.0f32, 0.0f32);
+                let (xa, xb) = (x0 as usize, x1 as usize);
+                let (sa, sb) = ((x0 + dx) as usize, (x1 + dx) as usize);
+                let mut st = 0.0f32;
                 for y in y0..y1 {
-                    let (tr, sr) = (t.row(y as usize), s.row((y + dy) as usize));
-                    for x in x0..x1 {
-                        let (a, b) = (tr[x as usize], sr[(x + dx) as usize]);
-                        ts += a * a;
-                        ss += b * b;
-                        st += a * b;
-                    }
+                    let (tr, sr) = (&t.row(y as usize)[xa..xb], &s.row((y + dy) as usize)[sa..sb]);
+                    st += tr.iter().zip(sr).map(|(a, b)| a * b).sum::<f32>();
                 }
+                let (ya, yb) = (y0 as usize, y1 as usize);
+                let ts = self.target_energy.sum(xa, ya, xb, yb);
+                let ss = self.source_energy.sum(sa, (y0 + dy) as usize, sb, (y1 + dy) as usize);
                 correlation(ts, ss, st).map(|c| (c, dx, dy))
             })
             .collect();
