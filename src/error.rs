@@ -48,6 +48,9 @@ pub enum Error {
     /// The named thing does not exist.
     #[error("{0} not found")]
     NotFound(String),
+    /// The route exists but not with this HTTP method (HTTP only: a gRPC path has no methods).
+    #[error("method {0} is not allowed on this route; the Allow header lists those that are")]
+    MethodNotAllowed(String),
     /// The thing to create exists already.
     #[error("{0} already exists")]
     AlreadyExists(String),
@@ -98,6 +101,7 @@ impl Error {
             Self::PayloadTooLarge { .. } => "payload_too_large",
             Self::ImageTooLarge { .. } => "image_too_large",
             Self::NotFound(_) => "not_found",
+            Self::MethodNotAllowed(_) => "method_not_allowed",
             Self::AlreadyExists(_) => "already_exists",
             Self::TooManyItems { .. } => "too_many_items",
             Self::NoReference(_) => "no_reference",
@@ -118,6 +122,7 @@ impl Error {
                 S::PAYLOAD_TOO_LARGE
             }
             Self::NotFound(_) => S::NOT_FOUND,
+            Self::MethodNotAllowed(_) => S::METHOD_NOT_ALLOWED,
             Self::AlreadyExists(_) => S::CONFLICT,
             Self::NoReference(_) => S::UNPROCESSABLE_ENTITY,
             Self::Unavailable(_) | Self::Overloaded { .. } => S::SERVICE_UNAVAILABLE,
@@ -137,6 +142,7 @@ impl Error {
             | Self::ImageTooLarge { .. } => C::InvalidArgument,
             Self::PayloadTooLarge { .. } | Self::TooManyItems { .. } | Self::Overloaded { .. } => C::ResourceExhausted,
             Self::NotFound(_) => C::NotFound,
+            Self::MethodNotAllowed(_) => C::Unimplemented,
             Self::AlreadyExists(_) => C::AlreadyExists,
             Self::NoReference(_) => C::FailedPrecondition,
             Self::Unavailable(_) => C::Unavailable,

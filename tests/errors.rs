@@ -335,3 +335,40 @@ async fn a_form_refused_early_is_read_to_its_end_and_the_connection_stays_open()
     written.unwrap();
     server.stop().await;
 }
+
+/// Refusals that come from the HTTP layer itself (a query string that does not parse, a method the route
+/// does not take) have the same JSON error body as the service's; a truncated JPEG is refused; a time is
+/// answered at the precision it is stored at.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_layer_refusals_have_the_error_body_and_times_read_back_as_answered() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    for (query, words) in [
+        ("/v1/sites/lab/references?limit=abc", "limit"),
+        ("/v1/sites/lab/references?colour=red", "colour"),
+        ("/v1/sites/lab/references/near?x=1&y=2", "radius_m"),
+    ] {
+        expect_http(server.get_json(query).await, 400, "malformed_request", words);
+    }
+    let response = server.client.delete(server.url("/v1/sites/lab")).send().await.unwrap();
+    assert_eq!(response.headers()["allow"], "GET,HEAD");
+    let got = (response.status().as_u16(), response.json::<Value>().await.unwrap());
+    expect_http(got, 405, "method_not_allowed", "DELETE");
+
+    let whole = jpeg(64, 48, 1);
+    let truncated = whole[..whole.len() / 2].to_vec();
+    let meta = json!({"run_id": "a", "index": 0, "pose": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+        "captured_at": "2026-12-01T10:00:00.123456789Z"});
+    expect_http(server.register("lab", meta.clone(), truncated).await, 422, "bad_image", "truncated");
+    let (status, created) = server.register("lab", meta, whole).await;
+    assert_eq!(status, 201, "{created}");
+    assert_eq!(created["captured_at"], "2026-12-01T10:00:00.123456+00:00");
+    let (_, listed) = server.get_json("/v1/sites/lab/references").await;
+    assert_eq!(listed["references"][0]["captured_at"], created["captured_at"]);
+    let (status, created) = server.post_json("/v1/sites", json!({"id": "lab-2"})).await;
+    assert_eq!(status, 201, "{created}");
+    let (_, read) = server.get_json("/v1/sites/lab-2").await;
+    assert_eq!(read["created_at"], created["created_at"]);
+    server.stop().await;
+}

@@ -14,6 +14,17 @@ pub use ids::{RunId, SiteId};
 pub use pose::{MAX_COORDINATE_M, Pose, angle_difference, normalize_yaw};
 pub use reference::{ImageFormat, NewReference, Reference, ReferenceId, Run, Site};
 
+/// `t` at the precision the databases keep, microseconds (`created_at_us`, `captured_at_us`): every time
+/// the service takes in or stamps goes through it, so that what a create answers is what a read returns.
+pub fn stored_precision(t: chrono::DateTime<chrono::Utc>) -> chrono::DateTime<chrono::Utc> {
+    chrono::DateTime::from_timestamp_micros(t.timestamp_micros()).unwrap_or(t)
+}
+
+/// The current time at [`stored_precision`].
+pub fn now() -> chrono::DateTime<chrono::Utc> {
+    stored_precision(chrono::Utc::now())
+}
+
 /// A rule that input broke, with the offending field named.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{field}: {message}")]

@@ -7,7 +7,7 @@
 use axum::Json;
 use axum::extract::multipart::MultipartError;
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{FromRequest, Multipart, Request};
+use axum::extract::{FromRequest, FromRequestParts, Multipart, Query, Request};
 use axum::response::{IntoResponse, Response};
 use serde::de::DeserializeOwned;
 
@@ -70,6 +70,21 @@ impl<S: Send + Sync> FromRequest<S> for ApiMultipart {
                 e.body_text()
             ))
         })
+    }
+}
+
+/// `Query<T>` whose rejection (a parameter missing, unknown, repeated or of the
+/// wrong type) is a service error with our body.
+pub struct ApiQuery<T>(pub T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for ApiQuery<T> {
+    type Rejection = Error;
+
+    async fn from_request_parts(parts: &mut http::request::Parts, state: &S) -> Result<Self, Error> {
+        Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Query(value)| Self(value))
+            .map_err(|e| Error::MalformedRequest(format!("query string: {}", e.body_text())))
     }
 }
 

@@ -2,7 +2,7 @@
 //! the answer. No rule of the API lives here.
 
 use axum::Json;
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
@@ -11,7 +11,7 @@ use utoipa::IntoParams;
 use super::AppState;
 use super::detection_dto::{ChangeDto, DetectionDto};
 use super::dto::*;
-use super::error::{ApiJson, ApiMultipart, ErrorBody};
+use super::error::{ApiJson, ApiMultipart, ApiQuery, ErrorBody};
 use super::multipart::{read_detection, read_items, read_single};
 use crate::error::{Error, Result};
 use crate::service::{Batch, Caller, ChangeImage};
@@ -97,7 +97,7 @@ pub struct ListQuery {
 pub async fn list_references(
     State(app): State<AppState>,
     Path(site_id): Path<String>,
-    Query(q): Query<ListQuery>,
+    ApiQuery(q): ApiQuery<ListQuery>,
 ) -> Result<Json<ReferencesDto>> {
     let (references, next) = app
         .service
@@ -126,7 +126,7 @@ pub struct NearQuery {
 pub async fn query_references(
     State(app): State<AppState>,
     Path(site_id): Path<String>,
-    Query(q): Query<NearQuery>,
+    ApiQuery(q): ApiQuery<NearQuery>,
 ) -> Result<Json<NearbyListDto>> {
     let found = app.service.query_references(&Caller::anonymous(), &site_id, (q.x, q.y), q.radius_m, q.limit).await?;
     Ok(Json(NearbyListDto { references: found.into_iter().map(Into::into).collect() }))

@@ -114,6 +114,7 @@ pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
         .fallback(|| async { Error::NotFound("route".into()) })
+        .method_not_allowed_fallback(|method: http::Method| async move { Error::MethodNotAllowed(method.to_string()) })
         .layer(timeout)
         .layer(axum::middleware::from_fn_with_state(metrics, track_http))
         .layer(tower_http::trace::TraceLayer::new_for_http())

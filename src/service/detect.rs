@@ -227,7 +227,7 @@ impl Service {
             site: site_id,
             pose: live_pose,
             captured_at,
-            created_at: chrono::Utc::now(),
+            created_at: crate::domain::now(),
             width: checked.width,
             height: checked.height,
             reference: PairedFrame {

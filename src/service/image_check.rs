@@ -3,6 +3,11 @@
 //! any large allocation), then a full decode under allocation limits (so
 //! truncated or corrupt data is refused too). The decoded pixels are what
 //! the models then see.
+//!
+//! The JPEG decoder fills what a truncated scan leaves out with grey instead
+//! of failing, so a JPEG must also end its last scan with the end-of-image
+//! marker: a cut-off upload would otherwise be stored as a reference, and a
+//! live frame half grey reads as a change.
 
 use std::io::Cursor;
 
@@ -54,6 +59,9 @@ pub fn decode_image(bytes: &[u8], limits: &LimitsConfig) -> Result<(CheckedImage
     if u64::from(width) * u64::from(height) > limits.max_image_pixels {
         return Err(too_large(format!("{} pixels", limits.max_image_pixels)));
     }
+    if format == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(Error::BadImage("the JPEG is truncated: its last scan has no end-of-image marker".into()));
+    }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), codec);
     let mut decode_limits = Limits::default();
     decode_limits.max_image_width = Some(limits.max_image_width);
@@ -64,6 +72,14 @@ pub fn decode_image(bytes: &[u8], limits: &LimitsConfig) -> Result<(CheckedImage
     let decoded = reader.decode().map_err(|e| Error::BadImage(e.to_string()))?.into_rgb8();
     let rgb = RgbImage::from_rgb8(width as usize, height as usize, decoded.as_raw()).map_err(Error::internal)?;
     Ok((CheckedImage { format, width, height }, rgb))
+}
+
+/// Whether an end-of-image marker (`FF D9`) follows the last start-of-scan
+/// marker (`FF DA`). Inside a scan's entropy-coded data a `FF` byte is only
+/// ever followed by `00` or a restart marker, so neither pair can occur there.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let Some(last_scan) = bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]) else { return false };
+    bytes[last_scan..].windows(2).any(|w| w == [0xFF, 0xD9])
 }
 
 #[cfg(test)]
@@ -91,6 +107,24 @@ mod tests {
         let png = png(64, 48);
         assert!(matches!(decode_image(&png[..png.len() - 20], &limits), Err(Error::BadImage(_))));
         assert!(matches!(decode_image(b"GIF89a\x01\x00\x01\x00", &limits), Err(Error::UnsupportedImageFormat(_))));
+    }
+
+    #[test]
+    fn refuses_a_truncated_jpeg_that_the_decoder_would_fill_in() {
+        let limits = Config::defaults().limits;
+        let noise = image::RgbImage::from_fn(160, 120, |x, y| {
+            image::Rgb([(x * 7 + y * 13) as u8, (x * y) as u8, (x ^ y) as u8])
+        });
+        let mut out = Cursor::new(Vec::new());
+        noise.write_to(&mut out, Codec::Jpeg).unwrap();
+        let jpeg = out.into_inner();
+        assert!(decode_image(&jpeg, &limits).is_ok());
+        for cut in [jpeg.len() / 2, jpeg.len() - 2] {
+            match decode_image(&jpeg[..cut], &limits) {
+                Err(Error::BadImage(message)) => assert!(message.contains("truncated"), "{message}"),
+                other => panic!("{cut} of {} bytes: {other:?}", jpeg.len()),
+            }
+        }
     }
 
     #[test]

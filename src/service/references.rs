@@ -39,10 +39,10 @@ pub struct NearbyReference {
     pub distance_m: f64,
 }
 
-/// Parses an RFC 3339 time.
+/// Parses an RFC 3339 time, kept to the microsecond as it is stored.
 pub(super) fn parse_time(field: &str, value: &str) -> Result<DateTime<Utc>> {
     DateTime::parse_from_rfc3339(value)
-        .map(|t| t.with_timezone(&Utc))
+        .map(|t| crate::domain::stored_precision(t.with_timezone(&Utc)))
         .map_err(|e| Invalid::new(field, format!("must be an RFC 3339 time, got {value:?} ({e})")).into())
 }
 
@@ -218,6 +218,13 @@ impl Service {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn times_are_kept_to_the_microsecond_they_are_stored_at() {
+        let t = parse_time("captured_at", "2026-12-01T10:00:00.123456789+01:00").unwrap();
+        assert_eq!(t.to_rfc3339(), "2026-12-01T09:00:00.123456+00:00");
+        assert!(parse_time("captured_at", "yesterday").is_err());
+    }
 
     #[test]
     fn page_tokens_round_trip_and_bad_ones_are_refused() {

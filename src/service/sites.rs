@@ -17,7 +17,7 @@ impl Service {
         let site = Site {
             name: if name.is_empty() { id.to_string() } else { name.to_owned() },
             id,
-            created_at: chrono::Utc::now(),
+            created_at: crate::domain::now(),
             reference_count: 0,
         };
         self.inner.storage.db.insert_site(&site).await?;
