@@ -91,19 +91,34 @@ async fn bad_input_is_refused_and_nothing_changes(backend: Backend) {
         &LIMIT.to_string(),
     );
     // ... and a body over the transport limit: a batch whose second image
-    // ends just past `limits.max_batch_bytes` (so the refusal comes at the
-    // end of the upload and the client reads the answer, as curl would).
+    // ends past `limits.max_batch_bytes`. The first item (small, so that it
+    // arrives before the body passes the limit) was read and refused on its
+    // own, so the batch is answered: that item's outcome, and the break as
+    // `aborted`.
     let batch = Form::new()
         .text("metadata", meta.clone())
-        .part("image", Part::bytes(vec![1u8; BATCH_LIMIT / 2]))
+        .part("image", Part::bytes(vec![1u8; 1000]))
         .text("metadata", meta.clone())
-        .part("image", Part::bytes(vec![2u8; BATCH_LIMIT / 2]));
+        .part("image", Part::bytes(vec![2u8; BATCH_LIMIT]));
     let r = server.client.post(server.url("/v1/sites/lab/references/batch")).multipart(batch).send().await.unwrap();
+    let (status, body): (u16, Value) = (r.status().as_u16(), r.json().await.unwrap());
+    assert_eq!(status, 200, "{body}");
+    // (The second image is over `max_image_bytes` too: whether its own refusal is read before the body's
+    // depends on how the upload was split into reads, so only what holds either way is asserted.)
+    assert_eq!(body["registered"], 0, "{body}");
+    assert_eq!(body["results"][0]["error"]["code"], "bad_image", "{body}");
+    assert_eq!(body["aborted"]["code"], "payload_too_large", "{body}");
+    let message = body["aborted"]["message"].as_str().unwrap();
+    assert!(message.contains(&format!("request body exceeds the limit of {BATCH_LIMIT} bytes")), "{body}");
+    // A form that breaks before its first item is refused as a whole.
+    let broken =
+        Form::new().text("thumbnail", "x").text("metadata", meta.clone()).part("image", Part::bytes(jpeg(8, 8, 9)));
+    let r = server.client.post(server.url("/v1/sites/lab/references/batch")).multipart(broken).send().await.unwrap();
     expect_http(
         (r.status().as_u16(), r.json().await.unwrap()),
-        413,
-        "payload_too_large",
-        &format!("request body exceeds the limit of {BATCH_LIMIT} bytes"),
+        400,
+        "malformed_request",
+        "unexpected part `thumbnail`",
     );
     let huge = vec![0u8; LIMIT * 4];
     let status = grpc.register_reference(grpc_item("a", 5, at(1.0, 0.0, 0.0), huge)).await.unwrap_err();
@@ -370,5 +385,51 @@ async fn http_layer_refusals_have_the_error_body_and_times_read_back_as_answered
     assert_eq!(status, 201, "{created}");
     let (_, read) = server.get_json("/v1/sites/lab-2").await;
     assert_eq!(read["created_at"], created["created_at"]);
+    server.stop().await;
+}
+
+/// A batch that breaks off part-way is answered with the items before the break, those stored, and the
+/// break as `aborted`, on both protocols; an image over its limit inside a batch is that item's refusal.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_broken_off_part_way_answers_the_items_it_stored() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.limits.max_image_bytes = LIMIT;
+    config.limits.max_batch_bytes = BATCH_LIMIT * 4;
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+    let meta = |index: u64| metadata("a", index, index as f64, 0.0, 0.0).to_string();
+    let batch = Form::new()
+        .text("metadata", meta(10))
+        .part("image", Part::bytes(jpeg(16, 16, 10)))
+        .text("metadata", meta(11))
+        .part("image", Part::bytes(vec![3u8; LIMIT + 1]))
+        .text("metadata", meta(12))
+        .part("image", Part::bytes(jpeg(16, 16, 12)))
+        .text("thumbnail", "not a part of a batch");
+    let r = server.client.post(server.url("/v1/sites/lab/references/batch")).multipart(batch).send().await.unwrap();
+    let (status, body): (u16, Value) = (r.status().as_u16(), r.json().await.unwrap());
+    assert_eq!(status, 200, "{body}");
+    assert_eq!((body["registered"].as_u64(), body["failed"].as_u64()), (Some(2), Some(1)), "{body}");
+    assert_eq!(body["results"][1]["error"]["code"], "payload_too_large", "{body}");
+    assert_eq!(body["results"][2]["reference"]["index"], 12, "{body}");
+    assert_eq!(body["aborted"]["code"], "malformed_request", "{body}");
+    assert!(body["aborted"]["message"].as_str().unwrap().contains("thumbnail"), "{body}");
+    let (_, listed) = server.get_json("/v1/sites/lab/references").await;
+    let indices: Vec<u64> =
+        listed["references"].as_array().unwrap().iter().map(|r| r["index"].as_u64().unwrap()).collect();
+    assert_eq!(indices, [10, 12]);
+
+    // gRPC: the second message is over the transport limit; the first is answered and stored.
+    let items = vec![
+        grpc_item("b", 0, at(0.0, 1.0, 0.0), jpeg(16, 16, 20)),
+        grpc_item("b", 1, at(0.0, 1.1, 0.0), vec![0u8; LIMIT * 4]),
+    ];
+    let answer = server.grpc().await.register_references(futures::stream::iter(items)).await.unwrap().into_inner();
+    assert_eq!((answer.registered, answer.failed, answer.results.len()), (1, 0, 1), "{answer:?}");
+    let aborted = answer.aborted.expect("the break is reported");
+    assert_eq!(aborted.code, "payload_too_large", "{aborted:?}");
+    let (_, listed) = server.get_json("/v1/sites/lab/references?run_id=b").await;
+    assert_eq!(listed["references"].as_array().unwrap().len(), 1);
     server.stop().await;
 }

@@ -23,6 +23,19 @@ impl ReferenceMapApi {
 
 type Reply<T> = Result<Response<T>, Status>;
 
+/// Why a registration stream could not be read on: a message over the transport limit (tonic's
+/// OUT_OF_RANGE) is the payload refusal the HTTP batch gives too; anything else a broken stream.
+fn stream_break(status: &Status, service: &Service) -> Error {
+    if status.code() == tonic::Code::OutOfRange {
+        Error::PayloadTooLarge {
+            what: "a stream message".into(),
+            limit: service.limits().max_image_bytes + super::MESSAGE_OVERHEAD,
+        }
+    } else {
+        Error::MalformedRequest(format!("the stream broke off: {}", status.message()))
+    }
+}
+
 fn optional(limit: u32) -> Option<u32> {
     (limit != 0).then_some(limit)
 }
@@ -68,6 +81,7 @@ impl ReferenceMap for ReferenceMapApi {
         let site = first.site_id.clone();
         let mut batch = Batch::start(&self.service, &caller, &site)?;
         let mut next = Some(first);
+        let mut read = Ok(());
         while let Some(m) = next.take() {
             let item = if m.site_id == site {
                 Ok(convert::register_input(m))
@@ -78,15 +92,20 @@ impl ReferenceMap for ReferenceMapApi {
                 )))
             };
             batch.add(item).await;
-            next = stream.next().await.transpose()?;
+            match stream.next().await.transpose() {
+                Ok(following) => next = following,
+                Err(status) => read = Err(stream_break(&status, &self.service)),
+            }
         }
-        let results: Vec<pb::ItemResult> = batch.finish().into_iter().map(convert::item_result).collect();
+        let outcome = batch.finish_after(read)?;
+        let results: Vec<pb::ItemResult> = outcome.items.into_iter().map(convert::item_result).collect();
         let registered =
             results.iter().filter(|r| matches!(r.outcome, Some(pb::item_result::Outcome::Reference(_)))).count() as u32;
         Ok(Response::new(pb::RegisterReferencesResponse {
             failed: results.len() as u32 - registered,
             registered,
             results,
+            aborted: outcome.aborted.as_ref().map(convert::item_error),
         }))
     }
 

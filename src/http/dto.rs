@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::domain::{Pose, Reference, Run, Site};
-use crate::service::{ItemOutcome, NearbyReference, PairedReference, PairingOutcome, PairingOverrides};
+use crate::service::{BatchOutcome, NearbyReference, PairedReference, PairingOutcome, PairingOverrides};
 
 use super::error::ErrorDetail;
 
@@ -147,10 +147,14 @@ pub struct BatchDto {
     pub registered: u32,
     /// Items refused.
     pub failed: u32,
+    /// Present when the form broke off after `results` (a malformed part, the body over its limit): the
+    /// items listed were read (and those with a reference stored); nothing after them was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aborted: Option<ErrorDetail>,
 }
 
-impl From<Vec<ItemOutcome>> for BatchDto {
-    fn from(outcomes: Vec<ItemOutcome>) -> Self {
+impl From<BatchOutcome> for BatchDto {
+    fn from(BatchOutcome { items: outcomes, aborted }: BatchOutcome) -> Self {
         let registered = outcomes.iter().filter(|o| o.result.is_ok()).count() as u32;
         let failed = outcomes.len() as u32 - registered;
         let results = outcomes
@@ -160,7 +164,7 @@ impl From<Vec<ItemOutcome>> for BatchDto {
                 Err(e) => ItemResultDto { position: o.position, reference: None, error: Some(ErrorDetail::of(&e)) },
             })
             .collect();
-        Self { results, registered, failed }
+        Self { results, registered, failed, aborted: aborted.as_ref().map(ErrorDetail::of) }
     }
 }
 

@@ -72,11 +72,11 @@ pub async fn register_batch(
     let limits = app.service.limits().clone();
     let batch = tokio::sync::Mutex::new(Batch::start(&app.service, &caller, &site_id)?);
     let shared = &batch;
-    read_items(form, limits.max_image_bytes, limits.max_batch_bytes, |item| async move {
+    let read = read_items(form, limits.max_image_bytes, limits.max_batch_bytes, |item| async move {
         shared.lock().await.add(item).await;
     })
-    .await?;
-    Ok(Json(batch.into_inner().finish().into()))
+    .await;
+    Ok(Json(batch.into_inner().finish_after(read.map(|_| ()))?.into()))
 }
 
 /// Filters of a reference listing.

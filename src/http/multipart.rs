@@ -19,16 +19,18 @@ use super::error::multipart_error;
 use crate::error::{Error, Result};
 use crate::service::{DetectInput, RegisterInput};
 
-/// Reads one part's bytes, refusing it as soon as it passes `limit`.
-async fn read_part(mut field: Field<'_>, what: &str, limit: usize, body_limit: usize) -> Result<Bytes> {
+/// Reads one part's bytes. The outer error is a fault of the body (the form
+/// cannot be read on); the inner one refuses this part alone, as soon as it
+/// passes `limit` (the rest of it is skipped when the next part is read).
+async fn read_part(mut field: Field<'_>, what: &str, limit: usize, body_limit: usize) -> Result<Result<Bytes>> {
     let mut buffer = BytesMut::new();
     while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, body_limit))? {
         if buffer.len() + chunk.len() > limit {
-            return Err(Error::PayloadTooLarge { what: format!("part `{what}`"), limit });
+            return Ok(Err(Error::PayloadTooLarge { what: format!("part `{what}`"), limit }));
         }
         buffer.extend_from_slice(&chunk);
     }
-    Ok(buffer.freeze())
+    Ok(Ok(buffer.freeze()))
 }
 
 fn parse_metadata(bytes: &[u8]) -> Result<RegisterMetadataDto> {
@@ -95,17 +97,16 @@ where
                         "part `metadata` follows another `metadata` without an `image` between".into(),
                     ));
                 }
-                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await?;
+                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await??;
                 pending = Some(parse_metadata(&bytes));
             }
             "image" => {
                 let metadata = pending
                     .take()
                     .ok_or_else(|| Error::MalformedRequest("missing part `metadata` before part `image`".into()))?;
-                let image = read_part(field, "image", image_limit, body_limit).await;
+                let image = read_part(field, "image", image_limit, body_limit).await?;
                 let item = match (metadata, image) {
                     (Ok(metadata), Ok(image)) => Ok(input(metadata, image)),
-                    (_, Err(e @ Error::PayloadTooLarge { .. })) => return Err(e),
                     (Err(e), _) | (_, Err(e)) => Err(e),
                 };
                 each(item).await;
@@ -140,7 +141,7 @@ async fn read_detection_from(form: &mut Multipart, image_limit: usize, body_limi
         let name = field.name().unwrap_or_default().to_owned();
         match (name.as_str(), &metadata, &image) {
             ("metadata", None, None) => {
-                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await?;
+                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await??;
                 let mut json = serde_json::Deserializer::from_slice(&bytes);
                 metadata = Some(serde_path_to_error::deserialize(&mut json).map_err(|e| {
                     Error::MalformedRequest(format!(
@@ -150,7 +151,7 @@ async fn read_detection_from(form: &mut Multipart, image_limit: usize, body_limi
                     ))
                 })?);
             }
-            ("image", Some(_), None) => image = Some(read_part(field, "image", image_limit, body_limit).await?),
+            ("image", Some(_), None) => image = Some(read_part(field, "image", image_limit, body_limit).await??),
             ("image", None, _) => {
                 return Err(Error::MalformedRequest("missing part `metadata` before part `image`".into()));
             }

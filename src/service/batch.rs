@@ -5,6 +5,13 @@
 //! memory whole), each in its own transaction, and each gets its own outcome:
 //! one bad frame does not cost the robot the rest of its run. Items beyond
 //! `limits.max_batch_items` are answered `too_many_items` and not stored.
+//!
+//! A form or stream that breaks off part-way (a malformed part, a body over
+//! its limit, a message over the transport limit) cannot be read on, but the
+//! items before the break are stored: once one item has been answered the
+//! batch is answered too, with those items' outcomes and the break as
+//! `aborted`, so that the client knows what to resend. A break before the
+//! first item refuses the request as a whole (nothing was stored).
 
 use super::{Caller, RegisterInput, Service};
 use crate::domain::{Reference, SiteId};
@@ -34,6 +41,14 @@ impl<'a> Batch<'a> {
         Ok(Self { service, caller, site: site.to_owned(), outcomes: Vec::new() })
     }
 
+    /// The batch's answer once reading stopped, `read` saying how.
+    pub fn finish_after(self, read: Result<()>) -> Result<BatchOutcome> {
+        match read {
+            Err(e) if self.outcomes.is_empty() => Err(e),
+            read => Ok(BatchOutcome { items: self.outcomes, aborted: read.err() }),
+        }
+    }
+
     /// Registers the next item (or records why it could not even be read).
     pub async fn add(&mut self, item: Result<RegisterInput>) {
         let position = u32::try_from(self.outcomes.len()).unwrap_or(u32::MAX);
@@ -48,9 +63,13 @@ impl<'a> Batch<'a> {
         };
         self.outcomes.push(ItemOutcome { position, result });
     }
+}
 
-    /// The outcomes, in order.
-    pub fn finish(self) -> Vec<ItemOutcome> {
-        self.outcomes
-    }
+/// A batch's answer.
+#[derive(Debug)]
+pub struct BatchOutcome {
+    /// One outcome per item read, in order.
+    pub items: Vec<ItemOutcome>,
+    /// Why the form or stream could not be read past the last item, when it broke off.
+    pub aborted: Option<Error>,
 }

@@ -20,7 +20,7 @@ mod sites;
 use std::sync::Arc;
 
 pub use admission::Admission;
-pub use batch::{Batch, ItemOutcome};
+pub use batch::{Batch, BatchOutcome, ItemOutcome};
 pub use changes::ChangeImage;
 pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
 pub use image_check::{CheckedImage, decode_image};
