@@ -112,6 +112,13 @@ pub const MAX_SESSIONS_PER_MODEL: usize = 16;
 /// Most CPU workers (`server.cpu_workers`); each is a blocking thread doing a whole detection.
 pub const MAX_CPU_WORKERS: usize = 256;
 
+/// Most database connections of the pool.
+pub const MAX_DB_CONNECTIONS: u64 = 1000;
+
+/// A day and a year, seconds: the upper bounds of the time settings.
+const DAY_S: u64 = 24 * 3600;
+const YEAR_S: u64 = 365 * DAY_S;
+
 /// `[inference]`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -265,6 +272,32 @@ impl Config {
         ];
         if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(key_error(*key, "must be greater than 0"));
+        }
+        // Upper bounds that keep each value's arithmetic and allocations sane (a pool of 4·10⁹ connections
+        // aborted the start; a grace of 2⁶³ s overflowed the sweeper's clock on every tick).
+        let at_most = [
+            ("storage.max_connections", u64::from(self.storage.max_connections), MAX_DB_CONNECTIONS),
+            ("server.request_timeout_s", self.server.request_timeout_s, DAY_S),
+            ("server.shutdown_grace_s", self.server.shutdown_grace_s, DAY_S),
+            ("server.retry_after_s", self.server.retry_after_s, DAY_S),
+            ("storage.sweep_interval_s", self.storage.sweep_interval_s, YEAR_S),
+            ("storage.orphan_grace_s", self.storage.orphan_grace_s, YEAR_S),
+            ("inference.intra_threads", self.inference.intra_threads as u64, MAX_CPU_WORKERS as u64),
+        ];
+        if let Some((key, _, max)) = at_most.iter().find(|(_, v, max)| v > max) {
+            return Err(key_error(*key, format!("must be at most {max}")));
+        }
+        if self.storage.orphan_grace_s < self.server.request_timeout_s {
+            return Err(key_error(
+                "storage.orphan_grace_s",
+                format!(
+                    "must be at least server.request_timeout_s ({} s): a younger blob may belong to a registration still in flight",
+                    self.server.request_timeout_s
+                ),
+            ));
+        }
+        if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.filter) {
+            return Err(key_error("log.filter", format!("is not a tracing filter: {e}")));
         }
         if self.attention.search_radius_cells > MAX_SEARCH_RADIUS_CELLS {
             return Err(key_error(
@@ -456,6 +489,23 @@ mod tests {
         assert!(err.to_string().contains("server.cpu_workers"), "{err}");
         let c = Config::load_from(None, env(&[("CHANGEDET__SERVER__CPU_WORKERS", "3")])).unwrap();
         assert_eq!(c.server.cpu_worker_count(), 3);
+    }
+
+    #[test]
+    fn values_too_large_for_their_arithmetic_are_refused_with_their_key() {
+        for (variable, value, key, words) in [
+            ("CHANGEDET__STORAGE__MAX_CONNECTIONS", "4000000000", "storage.max_connections", "at most 1000"),
+            ("CHANGEDET__SERVER__REQUEST_TIMEOUT_S", "18446744073709552", "server.request_timeout_s", "at most 86400"),
+            ("CHANGEDET__STORAGE__ORPHAN_GRACE_S", "9223372036854775807", "storage.orphan_grace_s", "at most"),
+            ("CHANGEDET__STORAGE__ORPHAN_GRACE_S", "0", "storage.orphan_grace_s", "at least server.request_timeout_s"),
+            ("CHANGEDET__INFERENCE__INTRA_THREADS", "100000000000", "inference.intra_threads", "at most 256"),
+            ("CHANGEDET__LOG__FILTER", "foo=[[bad", "log.filter", "is not a tracing filter"),
+        ] {
+            let err = Config::load_from(None, env(&[(variable, value)])).unwrap_err().to_string();
+            assert!(err.contains(&format!("`{key}`")) && err.contains(words), "{variable}={value}: {err}");
+        }
+        let c = Config::load_from(None, env(&[("CHANGEDET__STORAGE__ORPHAN_GRACE_S", "30")])).unwrap();
+        assert_eq!(c.storage.orphan_grace_s, 30);
     }
 
     #[test]

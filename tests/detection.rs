@@ -415,6 +415,20 @@ async fn grpc_detects_unary_and_over_a_stream_that_survives_a_bad_frame() {
     let id = &last.change.as_ref().unwrap().id;
     let (status, _) = server.get_json(&format!("/v1/sites/{SITE}/changes/{id}")).await;
     assert_eq!(status, 200);
+
+    // A frame over the transport limit cannot be read, nor anything after it: the answers end with its
+    // status instead of a silent OK.
+    let over_transport_limit = vec![0u8; server.service.limits().max_image_bytes + (1 << 20)];
+    let frames = vec![
+        request(&live[0].1, file(&live[0].1.rgb)),
+        request(&live[1].1, over_transport_limit),
+        request(&live[1].1, file(&live[1].1.rgb)),
+    ];
+    let mut answers = grpc.detect_stream(tokio_stream::iter(frames)).await.unwrap().into_inner();
+    let first = answers.message().await.unwrap().expect("the first frame is answered");
+    assert!(matches!(&first.outcome, Some(Outcome::Result(_))), "{:?}", first.outcome);
+    let status = answers.message().await.expect_err("the stream ends with the transport's refusal");
+    assert_eq!(status.code(), tonic::Code::OutOfRange, "{status:?}");
     server.stop().await;
 }
 

@@ -143,9 +143,12 @@ impl ChangeDetection for ChangeDetectionApi {
             let mut sequence_number = 0u64;
             while let Some(frame) = frames.next().await {
                 let answer = match frame {
+                    // The frames could not be read on (one over the transport limit, one that does not
+                    // decode, the client gone): the answers end with that status, so a robot still
+                    // listening knows that nothing after its last answer was read.
                     Err(status) => {
-                        tracing::debug!(%status, "detection stream ended by the client");
-                        return;
+                        tracing::debug!(%status, "detection stream broken off");
+                        Err(status)
                     }
                     Ok(_) if sequence_number >= max_frames => Err(Status::resource_exhausted(format!(
                         "a detection stream takes at most {max_frames} frames (limits.max_stream_frames); open a new one"
