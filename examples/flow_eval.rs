@@ -198,8 +198,7 @@ fn oracle_prior(gt: &sim::Flow, changed: Option<&image::GrayImage>, w: usize) ->
             Correspondence { from, to: [from[0] + f64::from(f[0]), from[1] + f64::from(f[1])] }
         })
         .collect();
-    let cfg = changedet::vision::RansacConfig { inlier_threshold_px: 1.0, ..Default::default() };
-    changedet::vision::ransac::estimate_homography(&m, &cfg).ok().map(|r| r.model)
+    ransac_homography(&m, 1.0)
 }
 
 /// Homography from the confident correspondences (uncertainty < 0.3, every 8th pixel) of a first pass.
@@ -215,8 +214,13 @@ fn refit_prior(al: &changedet::vision::uncertainty::Alignment) -> Option<Homogra
             }
         }
     }
-    let cfg = changedet::vision::RansacConfig { inlier_threshold_px: 3.0, ..Default::default() };
-    changedet::vision::ransac::estimate_homography(&m, &cfg).ok().map(|r| r.model)
+    ransac_homography(&m, 3.0)
+}
+
+/// The RANSAC homography of `matches` at `threshold_px`, `None` without consensus.
+fn ransac_homography(matches: &[Correspondence], threshold_px: f64) -> Option<Homography> {
+    let cfg = changedet::vision::RansacConfig { inlier_threshold_px: threshold_px, ..Default::default() };
+    changedet::vision::ransac::estimate_homography(matches, &cfg).ok().map(|r| r.model)
 }
 
 /// Mean EPE after removing the first `k/20` of `order` (k = 0..20), trapezoid-integrated over [0, 0.95].

@@ -283,6 +283,7 @@ impl Config {
             ("storage.sweep_interval_s", self.storage.sweep_interval_s, YEAR_S),
             ("storage.orphan_grace_s", self.storage.orphan_grace_s, YEAR_S),
             ("inference.intra_threads", self.inference.intra_threads as u64, MAX_CPU_WORKERS as u64),
+            ("server.cpu_workers", self.server.cpu_workers as u64, MAX_CPU_WORKERS as u64),
         ];
         if let Some((key, _, max)) = at_most.iter().find(|(_, v, max)| v > max) {
             return Err(key_error(*key, format!("must be at most {max}")));
@@ -331,9 +332,6 @@ impl Config {
                     self.server.request_timeout_s
                 ),
             ));
-        }
-        if self.server.cpu_workers > MAX_CPU_WORKERS {
-            return Err(key_error("server.cpu_workers", format!("must be at most {MAX_CPU_WORKERS}")));
         }
         if limits.max_image_bytes > 1 << 30 {
             return Err(key_error("limits.max_image_bytes", "must be at most 1 GiB"));

@@ -25,10 +25,15 @@ pub use reference_map::ReferenceMapApi;
 /// Room for the other fields of a registration message around its image.
 const MESSAGE_OVERHEAD: usize = 64 * 1024;
 
+/// The largest message either service decodes: an image at its limit and the fields around it.
+fn message_limit(service: &Service) -> usize {
+    service.limits().max_image_bytes + MESSAGE_OVERHEAD
+}
+
 /// Every gRPC service of the server, and the health reporter to flip when
 /// readiness changes.
 pub async fn routes(service: Service) -> anyhow::Result<(Routes, tonic_health::server::HealthReporter)> {
-    let limit = service.limits().max_image_bytes + MESSAGE_OVERHEAD;
+    let limit = message_limit(&service);
     let api = pb::reference_map_server::ReferenceMapServer::new(ReferenceMapApi::new(service.clone()))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);

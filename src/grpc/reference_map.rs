@@ -27,10 +27,7 @@ type Reply<T> = Result<Response<T>, Status>;
 /// OUT_OF_RANGE) is the payload refusal the HTTP batch gives too; anything else a broken stream.
 fn stream_break(status: &Status, service: &Service) -> Error {
     if status.code() == tonic::Code::OutOfRange {
-        Error::PayloadTooLarge {
-            what: "a stream message".into(),
-            limit: service.limits().max_image_bytes + super::MESSAGE_OVERHEAD,
-        }
+        Error::PayloadTooLarge { what: "a stream message".into(), limit: super::message_limit(service) }
     } else {
         Error::MalformedRequest(format!("the stream broke off: {}", status.message()))
     }

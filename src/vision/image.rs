@@ -256,6 +256,48 @@ impl Mask {
 }
 
 impl GrayImage {
+    /// Bilinear samples of the `width × height` block at `(left, top)` displaced by `u`, row-major into
+    /// `out` (`width × height` values), as [`Image::sample_clamped`] gives them.
+    ///
+    /// The displacement is the same for every pixel of the block, so are its bilinear weights: where the
+    /// block and its right and lower neighbours lie inside the image, rows are read directly with the four
+    /// weights computed once (DIS's patches and its densification sample this way; per-pixel clamping and
+    /// `floor` had been a fifth of stage 1's time); elsewhere each pixel is sampled with clamping.
+    pub fn sample_shifted_block(
+        &self,
+        (left, top): (usize, usize),
+        (width, height): (usize, usize),
+        u: [f32; 2],
+        out: &mut [f32],
+    ) {
+        let (shift_x, shift_y) = (u[0].floor(), u[1].floor());
+        let (x0, y0) = (left as f32 + shift_x, top as f32 + shift_y);
+        let inside =
+            |origin: f32, extent: usize, len: usize| origin >= 0.0 && origin + extent as f32 <= len as f32 - 1.0;
+        if inside(x0, width, self.width) && inside(y0, height, self.height) {
+            let (fx, fy) = (u[0] - shift_x, u[1] - shift_y);
+            let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+            let (x0, y0) = (x0 as usize, y0 as usize);
+            for (y, row) in out.chunks_exact_mut(width).enumerate() {
+                let upper = &self.row(y0 + y)[x0..=x0 + width];
+                let lower = &self.row(y0 + y + 1)[x0..=x0 + width];
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v = upper[x] * weights[0]
+                        + upper[x + 1] * weights[1]
+                        + lower[x] * weights[2]
+                        + lower[x + 1] * weights[3];
+                }
+            }
+            return;
+        }
+        for (y, row) in out.chunks_exact_mut(width).enumerate() {
+            let sy = (top + y) as f32 + u[1];
+            for (x, v) in row.iter_mut().enumerate() {
+                *v = self.sample_clamped((left + x) as f32 + u[0], sy);
+            }
+        }
+    }
+
     /// 8-bit grey of values in `[0, 1]` (clamped; 255 = 1).
     pub fn to_unit8(&self) -> Vec<u8> {
         self.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect()

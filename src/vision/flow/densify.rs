@@ -95,9 +95,10 @@ pub(super) fn propagate(patches: &mut [PatchFlow], nx: usize, ny: usize, max_swe
 /// Dense flow on the target grid from the refined patches.
 ///
 /// Each output row gathers the rows of patches that cover it, patch by patch: a patch's displacement is the
-/// same for all its pixels, so are its bilinear weights, and its row segment is read straight from two rows
-/// of the source (as [`super::patch`] samples a patch) instead of locating and clamping four taps per pixel
-/// and patch. Every pixel still adds its patches in the same order, row of patches first.
+/// same for all its pixels, so its row segment is sampled with one set of bilinear weights
+/// ([`GrayImage::sample_shifted_block`], as the patches themselves are) instead of locating and clamping
+/// four taps per pixel and patch. Every pixel still adds its patches in the same order, row of patches
+/// first.
 pub(super) fn densify(target: &GrayImage, source: &GrayImage, grid: &PatchGrid<'_>) -> FlowField {
     let (w, h) = (target.width(), target.height());
     let nx = grid.xs.len();
@@ -105,10 +106,12 @@ pub(super) fn densify(target: &GrayImage, source: &GrayImage, grid: &PatchGrid<'
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let trow = target.row(y);
         let mut sums = vec![[0.0f32; 3]; w];
+        let mut samples = vec![0.0f32; grid.p];
         for iy in covering(grid.ys, grid.p, y) {
             for (ix, &ox) in grid.xs.iter().enumerate() {
                 let end = (ox + grid.p).min(w);
-                add_patch(source, y, ox, &grid.patches[iy * nx + ix], &trow[ox..end], &mut sums[ox..end]);
+                let pf = &grid.patches[iy * nx + ix];
+                add_patch(source, (ox, y), pf, &trow[ox..end], &mut sums[ox..end], &mut samples);
             }
         }
         for (o, [sx, sy, sw]) in row.iter_mut().zip(sums) {
@@ -119,34 +122,23 @@ pub(super) fn densify(target: &GrayImage, source: &GrayImage, grid: &PatchGrid<'
 }
 
 /// Adds patch `pf`'s weighted displacement to the pixels `left ..` of row `y` (`target` holds their values,
-/// `sums` their running `[Σ w·u, Σ w·v, Σ w]`): the weight is the patch's texture confidence over the
-/// mean-normalised difference that its displacement leaves at each pixel.
-fn add_patch(source: &GrayImage, y: usize, left: usize, pf: &PatchFlow, target: &[f32], sums: &mut [[f32; 3]]) {
-    let add = |sum: &mut [f32; 3], s: f32, t: f32| {
+/// `sums` their running `[Σ w·u, Σ w·v, Σ w]`, `samples` room for as many source samples): the weight is
+/// the patch's texture confidence over the mean-normalised difference that its displacement leaves at each
+/// pixel.
+fn add_patch(
+    source: &GrayImage,
+    (left, y): (usize, usize),
+    pf: &PatchFlow,
+    target: &[f32],
+    sums: &mut [[f32; 3]],
+    samples: &mut [f32],
+) {
+    let samples = &mut samples[..target.len()];
+    source.sample_shifted_block((left, y), (target.len(), 1), pf.u, samples);
+    for ((sum, &t), &s) in sums.iter_mut().zip(target).zip(samples.iter()) {
         let d = 255.0 * ((s - pf.mean_s) - (t - pf.mean_t));
         let wgt = (pf.confidence + 0.05) / d.abs().max(1.0);
         *sum = [sum[0] + wgt * pf.u[0], sum[1] + wgt * pf.u[1], sum[2] + wgt];
-    };
-    let (shift_x, shift_y) = (pf.u[0].floor(), pf.u[1].floor());
-    let (sx0, sy0) = (left as f32 + shift_x, y as f32 + shift_y);
-    let n = target.len();
-    let inside_x = sx0 >= 0.0 && sx0 + n as f32 <= source.width() as f32 - 1.0;
-    let inside_y = sy0 >= 0.0 && sy0 + 1.0 <= source.height() as f32 - 1.0;
-    if inside_x && inside_y {
-        let (fx, fy) = (pf.u[0] - shift_x, pf.u[1] - shift_y);
-        let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-        let (sx0, sy0) = (sx0 as usize, sy0 as usize);
-        let upper = &source.row(sy0)[sx0..=sx0 + n];
-        let lower = &source.row(sy0 + 1)[sx0..=sx0 + n];
-        for (x, (sum, &t)) in sums.iter_mut().zip(target).enumerate() {
-            let s =
-                upper[x] * weights[0] + upper[x + 1] * weights[1] + lower[x] * weights[2] + lower[x + 1] * weights[3];
-            add(sum, s, t);
-        }
-    } else {
-        for (x, (sum, &t)) in sums.iter_mut().zip(target).enumerate() {
-            add(sum, source.sample_clamped((left + x) as f32 + pf.u[0], y as f32 + pf.u[1]), t);
-        }
     }
 }
 

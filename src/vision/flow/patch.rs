@@ -106,48 +106,11 @@ impl Template {
         [self.ox as f32 + h, self.oy as f32 + h]
     }
 
-    /// Samples the source at displacement `u` into `buf`; returns its mean.
-    ///
-    /// The displacement is the same for every pixel of the patch, so are its bilinear weights: where the
-    /// patch and its right and lower neighbours lie inside the source, rows are read directly with the four
-    /// weights computed once (a fifth of stage 1's time went to per-pixel clamping and `floor` before);
-    /// elsewhere each pixel is sampled with clamping to the border.
+    /// Samples the source at displacement `u` into `buf` ([`GrayImage::sample_shifted_block`]); returns
+    /// its mean.
     fn sample(&self, source: &GrayImage, u: [f32; 2], buf: &mut [f32]) -> f32 {
-        let (shift_x, shift_y) = (u[0].floor(), u[1].floor());
-        let (left, top) = (self.ox as f32 + shift_x, self.oy as f32 + shift_y);
-        // The last origin whose patch keeps one more column (row) inside the source.
-        let last = |len: usize| len.checked_sub(self.p + 1).map(|v| v as f32);
-        let inside = |origin: f32, len: usize| last(len).is_some_and(|l| (0.0..=l).contains(&origin));
-        if inside(left, source.width()) && inside(top, source.height()) {
-            let (fx, fy) = (u[0] - shift_x, u[1] - shift_y);
-            let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-            let (left, top) = (left as usize, top as usize);
-            let mut sum = 0.0;
-            for (y, out) in buf.chunks_exact_mut(self.p).enumerate() {
-                let upper = &source.row(top + y)[left..=left + self.p];
-                let lower = &source.row(top + y + 1)[left..=left + self.p];
-                for (x, v) in out.iter_mut().enumerate() {
-                    *v = upper[x] * weights[0]
-                        + upper[x + 1] * weights[1]
-                        + lower[x] * weights[2]
-                        + lower[x + 1] * weights[3];
-                    sum += *v;
-                }
-            }
-            return sum / buf.len() as f32;
-        }
-        let mut k = 0;
-        let mut sum = 0.0;
-        for y in 0..self.p {
-            let sy = (self.oy + y) as f32 + u[1];
-            for x in 0..self.p {
-                let v = source.sample_clamped((self.ox + x) as f32 + u[0], sy);
-                buf[k] = v;
-                sum += v;
-                k += 1;
-            }
-        }
-        sum / k as f32
+        source.sample_shifted_block((self.ox, self.oy), (self.p, self.p), u, buf);
+        buf.iter().sum::<f32>() / buf.len() as f32
     }
 
     /// Mean squared mean-normalised residual of the samples in `buf` with mean `mean_s`.
