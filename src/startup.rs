@@ -83,13 +83,15 @@ impl Application {
         let grace = Duration::from_secs(server.shutdown_grace_s);
         let (stop_tx, stop_rx) = watch::channel(false);
 
-        let router = crate::http::router(self.service.clone(), Arc::new(Metrics::new()), timeout);
+        let metrics = Arc::new(Metrics::new());
+        let router = crate::http::router(self.service.clone(), metrics.clone(), timeout);
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
         crate::grpc::set_serving(&health, self.service.models_loaded()).await;
         let grpc = tonic::transport::Server::builder()
             .timeout(timeout)
+            .layer(crate::grpc::MetricsLayer::new(metrics))
             .add_routes(routes)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx.clone()));
 

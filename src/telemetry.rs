@@ -1,4 +1,4 @@
-//! Logs (tracing) and Prometheus metrics.
+//! Logs (tracing) and Prometheus metrics (HTTP requests here; gRPC calls through `grpc::metrics`).
 //!
 //! Metrics live in a registry owned by the application rather than in a global
 //! one, so that several servers in one test process do not share counters.
@@ -23,11 +23,16 @@ pub fn init_tracing(config: &LogConfig) {
     };
 }
 
-/// The HTTP request metrics.
+/// Latency buckets, seconds, of both protocols' request histograms.
+const LATENCY_BUCKETS: [f64; 13] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+/// The request metrics of both protocols.
 pub struct Metrics {
     registry: Registry,
     requests: IntCounterVec,
     latency: HistogramVec,
+    grpc_calls: IntCounterVec,
+    grpc_latency: HistogramVec,
 }
 
 impl Metrics {
@@ -42,13 +47,39 @@ impl Metrics {
         .expect("valid metric");
         let latency = HistogramVec::new(
             HistogramOpts::new("changedet_http_request_duration_seconds", "HTTP request latency, by route and status")
-                .buckets(vec![0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]),
+                .buckets(LATENCY_BUCKETS.to_vec()),
             &labels,
         )
         .expect("valid metric");
-        registry.register(Box::new(requests.clone())).expect("unique metric");
-        registry.register(Box::new(latency.clone())).expect("unique metric");
-        Self { registry, requests, latency }
+        let grpc_labels = ["grpc_service", "grpc_method", "grpc_code"];
+        let grpc_calls = IntCounterVec::new(
+            Opts::new("changedet_grpc_requests_total", "gRPC calls ended, by service, method and status code"),
+            &grpc_labels,
+        )
+        .expect("valid metric");
+        let grpc_latency = HistogramVec::new(
+            HistogramOpts::new(
+                "changedet_grpc_request_duration_seconds",
+                "gRPC call duration (a stream's from its request to its end), by service, method and status code",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &grpc_labels,
+        )
+        .expect("valid metric");
+        for metric in [&requests, &grpc_calls] {
+            registry.register(Box::new(metric.clone())).expect("unique metric");
+        }
+        for metric in [&latency, &grpc_latency] {
+            registry.register(Box::new(metric.clone())).expect("unique metric");
+        }
+        Self { registry, requests, latency, grpc_calls, grpc_latency }
+    }
+
+    /// Counts and times one ended gRPC call.
+    pub fn record_grpc(&self, service: &str, method: &str, code: &str, seconds: f64) {
+        let labels = [service, method, code];
+        self.grpc_calls.with_label_values(&labels).inc();
+        self.grpc_latency.with_label_values(&labels).observe(seconds);
     }
 
     /// The Prometheus text exposition of every metric.
@@ -65,10 +96,28 @@ impl Default for Metrics {
     }
 }
 
+/// The method as a label: a client may send any token as its method, so only the standard ones are
+/// their own label and every other is `other` (one series per invented method would grow without bound).
+fn method_label(method: &http::Method) -> &str {
+    use http::Method;
+    let standard = [
+        Method::GET,
+        Method::HEAD,
+        Method::POST,
+        Method::PUT,
+        Method::DELETE,
+        Method::PATCH,
+        Method::OPTIONS,
+        Method::CONNECT,
+        Method::TRACE,
+    ];
+    if standard.contains(method) { method.as_str() } else { "other" }
+}
+
 /// Middleware: counts and times every request by its route template.
 pub async fn track_http(State(metrics): State<std::sync::Arc<Metrics>>, request: Request, next: Next) -> Response {
     let started = Instant::now();
-    let method = request.method().as_str().to_owned();
+    let method = method_label(request.method()).to_owned();
     let route =
         request.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
     let response = next.run(request).await;

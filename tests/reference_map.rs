@@ -267,17 +267,86 @@ async fn operations_endpoints_answer(backend: Backend) {
         "{metrics}"
     );
     assert!(metrics.contains("changedet_http_request_duration_seconds_bucket"));
+    let invented = reqwest::Method::from_bytes(b"M123Q").unwrap();
+    let odd = server.client.request(invented, server.url("/healthz")).send().await.unwrap();
+    assert_eq!(odd.status(), 405);
+    let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(!metrics.contains("M123Q"), "a method a client made up must not become a label: {metrics}");
+    assert!(
+        metrics.lines().any(|l| l.starts_with("changedet_http_requests_total")
+            && l.contains(r#"method="other""#)
+            && l.contains(r#"status="405""#)),
+        "{metrics}"
+    );
 
     let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
         .unwrap()
         .connect()
         .await
         .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     for service in ["", "changedet.v1.ReferenceMap"] {
         let reply =
             health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
         assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    }
+    grpc_calls_are_counted_by_method_and_code(&server, channel).await;
+}
+
+/// `/metrics` counts gRPC calls too: unary answers, a refusal, a client stream, an unknown method.
+async fn grpc_calls_are_counted_by_method_and_code(server: &TestServer, channel: tonic::transport::Channel) {
+    let mut grpc = server.grpc().await;
+    let missing = grpc.get_site(pb::GetSiteRequest { site_id: "absent".into() }).await.unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound);
+    grpc.create_site(pb::CreateSiteRequest { id: "metered".into(), name: "Metered".into() }).await.unwrap();
+    let item = pb::RegisterReferenceRequest {
+        site_id: "metered".into(),
+        run_id: "a".into(),
+        index: 0,
+        pose: Some(pb::Pose { x: 0.0, y: 0.0, yaw: 0.0 }),
+        captured_at: "2026-12-01T10:00:00Z".into(),
+        image: jpeg(16, 16, 0),
+    };
+    grpc.register_references(tokio_stream::iter(vec![item])).await.unwrap();
+    let mut raw = tonic::client::Grpc::new(channel);
+    raw.ready().await.unwrap();
+    let unknown = raw
+        .unary::<pb::ListSitesRequest, pb::ListSitesResponse, _>(
+            tonic::Request::new(pb::ListSitesRequest {}),
+            "/changedet.v1.Nowhere/Missing".parse().unwrap(),
+            tonic_prost::ProstCodec::default(),
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(unknown.code(), tonic::Code::Unimplemented);
+
+    let expected = [
+        ("grpc.health.v1.Health", "Check", "Ok", 2),
+        ("changedet.v1.ReferenceMap", "GetSite", "NotFound", 1),
+        ("changedet.v1.ReferenceMap", "CreateSite", "Ok", 1),
+        ("changedet.v1.ReferenceMap", "RegisterReferences", "Ok", 1),
+        ("unmatched", "unmatched", "Unimplemented", 1),
+    ];
+    let counted = |metrics: &str, (service, method, code, n): (&str, &str, &str, u32)| {
+        metrics.lines().any(|l| {
+            l.starts_with("changedet_grpc_requests_total{")
+                && l.contains(&format!(r#"grpc_service="{service}""#))
+                && l.contains(&format!(r#"grpc_method="{method}""#))
+                && l.contains(&format!(r#"grpc_code="{code}""#))
+                && l.ends_with(&format!(" {n}"))
+        })
+    };
+    // A call is recorded as its response ends on the server, which may be a moment after the client has it.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        if expected.iter().all(|&e| counted(&metrics, e)) {
+            assert!(metrics.contains("changedet_grpc_request_duration_seconds_bucket"), "{metrics}");
+            assert!(!metrics.contains("Nowhere"), "an unknown path must not become a label: {metrics}");
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "expected {expected:?} in\n{metrics}");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
 }
 

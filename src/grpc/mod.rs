@@ -4,6 +4,7 @@
 
 mod convert;
 mod detection;
+mod metrics;
 mod reference_map;
 
 use tonic::service::Routes;
@@ -20,6 +21,7 @@ pub mod pb {
 }
 
 pub use detection::ChangeDetectionApi;
+pub use metrics::MetricsLayer;
 pub use reference_map::ReferenceMapApi;
 
 /// Room for the other fields of a registration message around its image.
