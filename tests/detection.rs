@@ -243,6 +243,9 @@ async fn the_same_request_gives_the_same_answer_and_switches_change_what_they_sh
     server.stop().await;
 }
 
+/// How both protocols refuse an unknown polarity (as the other options' values: `invalid_argument`).
+const POLARITY_REFUSAL: &str = "options.polarity: must be inliers, unexplained or none";
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_detection_requests_are_refused_with_the_reason() {
     let data = TestData::new(Backend::Sqlite).await;
@@ -258,7 +261,7 @@ async fn bad_detection_requests_are_refused_with_the_reason() {
         (meta(pose.clone(), json!({})), b"not an image".to_vec(), 422, "neither PNG nor JPEG"),
         (meta(pose.clone(), json!({"threshold": 1.5})), file(&frame.rgb), 400, "options.threshold"),
         (meta(pose.clone(), json!({"min_region_area_px": 0})), file(&frame.rgb), 400, "options.min_region_area_px"),
-        (meta(pose.clone(), json!({"polarity": "sideways"})), file(&frame.rgb), 400, "polarity"),
+        (meta(pose.clone(), json!({"polarity": "sideways"})), file(&frame.rgb), 400, POLARITY_REFUSAL),
         (meta(pose.clone(), json!({"warp": false, "speed": 2})), file(&frame.rgb), 400, "speed"),
         (
             meta(pose.clone(), json!({"pairing": {"sequence_half_length": 1000}})),
@@ -293,6 +296,13 @@ async fn bad_detection_requests_are_refused_with_the_reason() {
     assert!(far.message().contains("m away"), "{}", far.message());
     let bad = grpc.detect(request(frame.slam_pose.x, b"nope".to_vec())).await.unwrap_err();
     assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
+    let sideways = pb::DetectRequest {
+        options: Some(pb::DetectOptions { polarity: Some("sideways".into()), ..Default::default() }),
+        ..request(frame.slam_pose.x, file(&frame.rgb))
+    };
+    let sideways = grpc.detect(sideways).await.unwrap_err();
+    assert_eq!(sideways.code(), tonic::Code::InvalidArgument, "{sideways:?}");
+    assert!(sideways.message().contains(POLARITY_REFUSAL), "{}", sideways.message());
     server.stop().await;
 }
 

@@ -247,6 +247,34 @@ async fn batch_items_beyond_the_limit_are_refused_not_stored(backend: Backend) {
     }
 }
 
+async fn site_names_are_limited_in_length_and_free_of_control_characters(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    let longest = "é".repeat(200);
+    let (status, site) = server.post_json("/v1/sites", json!({"id": "long", "name": longest})).await;
+    assert_eq!((status, site["name"].as_str()), (201, Some(longest.as_str())), "{site}");
+    let too_long = "é".repeat(201);
+    for (id, name, says) in [
+        ("toolong", too_long.as_str(), "at most 200 characters"),
+        ("nul", "a\u{0}b", "U+0000 at character 2"),
+        ("newline", "two\nlines", "U+000A at character 4"),
+    ] {
+        let (status, body) = server.post_json("/v1/sites", json!({"id": id, "name": name})).await;
+        assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains(says), "{body}");
+        let refused = server
+            .grpc()
+            .await
+            .create_site(pb::CreateSiteRequest { id: id.into(), name: name.into() })
+            .await
+            .unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+        assert!(refused.message().contains(says), "{refused:?}");
+        let (status, _) = server.get_json(&format!("/v1/sites/{id}")).await;
+        assert_eq!(status, 404, "a refused site is not stored");
+    }
+}
+
 async fn operations_endpoints_answer(backend: Backend) {
     let data = TestData::new(backend).await;
     let server = TestServer::start(data.config()).await;
@@ -258,6 +286,7 @@ async fn operations_endpoints_answer(backend: Backend) {
     assert!(ready["onnxruntime"]["build_info"].as_str().unwrap().contains("ORT Build Info"), "{ready}");
     let (_, spec) = server.get_json("/openapi.json").await;
     assert!(spec["paths"]["/v1/sites/{site_id}/pair"]["post"].is_object());
+    openapi_parameters_are_where_the_paths_say(&spec);
     server.get_json("/v1/sites/nope").await;
     let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
     assert!(
@@ -291,6 +320,38 @@ async fn operations_endpoints_answer(backend: Backend) {
         assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
     }
     grpc_calls_are_counted_by_method_and_code(&server, channel).await;
+}
+
+/// Every path parameter of the OpenAPI document is in its path template and every template variable is a
+/// declared path parameter; the query parameters are declared `in: query` (a generated client needs both).
+fn openapi_parameters_are_where_the_paths_say(spec: &serde_json::Value) {
+    let mut queries = Vec::new();
+    for (path, operations) in spec["paths"].as_object().unwrap() {
+        let variables: Vec<&str> = path.split('/').filter_map(|s| s.strip_prefix('{')?.strip_suffix('}')).collect();
+        for (method, operation) in operations.as_object().unwrap() {
+            let parameters = operation["parameters"].as_array().cloned().unwrap_or_default();
+            let declared: Vec<String> = parameters
+                .iter()
+                .filter(|p| p["in"] == "path")
+                .map(|p| p["name"].as_str().unwrap().to_owned())
+                .collect();
+            for name in &declared {
+                assert!(
+                    variables.contains(&name.as_str()),
+                    "{method} {path}: path parameter {name} not in the template"
+                );
+            }
+            for variable in &variables {
+                assert!(declared.iter().any(|d| d == variable), "{method} {path}: {{{variable}}} is not declared");
+            }
+            queries.extend(parameters.iter().filter(|p| p["in"] == "query").map(|p| format!("{path}?{}", p["name"])));
+        }
+    }
+    for expected in
+        [r#"/v1/sites/{site_id}/references?"page_token""#, r#"/v1/sites/{site_id}/references/near?"radius_m""#]
+    {
+        assert!(queries.iter().any(|q| q == expected), "{expected} not a query parameter: {queries:?}");
+    }
 }
 
 /// `/metrics` counts gRPC calls too: unary answers, a refusal, a client stream, an unknown method.
@@ -384,4 +445,5 @@ on_both_backends!(
     batches_report_each_item,
     batch_items_beyond_the_limit_are_refused_not_stored,
     operations_endpoints_answer,
+    site_names_are_limited_in_length_and_free_of_control_characters,
 );

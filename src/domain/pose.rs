@@ -41,7 +41,8 @@ impl Pose {
         if yaw.abs() > TAU {
             return Err(Invalid::new("pose.yaw", format!("must be in radians within [-2π, 2π], got {yaw}")));
         }
-        Ok(Self { x, y, yaw: normalize_yaw(yaw) })
+        // `+ 0.0` turns −0 into 0: PostgreSQL keeps the sign of a zero and SQLite does not.
+        Ok(Self { x: x + 0.0, y: y + 0.0, yaw: normalize_yaw(yaw) })
     }
 
     /// Euclidean distance between the positions, metres.
@@ -50,10 +51,14 @@ impl Pose {
     }
 }
 
-/// Maps any finite angle to (−π, π].
+/// Maps any finite angle to (−π, π]. An angle already there is returned as it is (the wrap-around
+/// arithmetic would change its last bits), and −0 becomes 0, so that both databases store the same value.
 pub fn normalize_yaw(yaw: f64) -> f64 {
+    if yaw > -PI && yaw <= PI {
+        return yaw + 0.0;
+    }
     let wrapped = yaw.rem_euclid(TAU);
-    if wrapped > PI { wrapped - TAU } else { wrapped }
+    (if wrapped > PI { wrapped - TAU } else { wrapped }) + 0.0
 }
 
 /// Absolute difference of two angles across the wrap-around, in [0, π].
@@ -88,7 +93,20 @@ mod tests {
         assert!((normalize_yaw(-PI) - PI).abs() < 1e-12);
     }
 
+    #[test]
+    fn a_negative_zero_is_stored_as_zero() {
+        let p = Pose::new(-0.0, -0.0, -0.0).unwrap();
+        assert!(p.x.is_sign_positive() && p.y.is_sign_positive() && p.yaw.is_sign_positive(), "{p:?}");
+        assert!(Pose::new(0.0, 0.0, -TAU).unwrap().yaw.is_sign_positive());
+    }
+
     proptest! {
+        #[test]
+        fn a_yaw_already_in_range_is_kept_to_the_bit(yaw in -PI..=PI) {
+            prop_assume!(yaw > -PI && yaw != 0.0);
+            prop_assert_eq!(Pose::new(0.0, 0.0, yaw).unwrap().yaw.to_bits(), yaw.to_bits());
+        }
+
         #[test]
         fn normalised_yaw_is_in_range_and_equivalent(yaw in -100.0f64..100.0) {
             let n = normalize_yaw(yaw);

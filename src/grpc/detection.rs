@@ -18,7 +18,6 @@ use crate::domain::Detection;
 use crate::domain::Invalid;
 use crate::error::Error;
 use crate::service::{Caller, ChangeImage, DetectInput, DetectOptions, DetectionOutcome, Service};
-use crate::vision::attention::Polarity;
 
 /// The gRPC face of detection.
 pub struct ChangeDetectionApi {
@@ -40,15 +39,8 @@ pub type DetectStream = Pin<Box<dyn Stream<Item = Result<pb::DetectStreamRespons
 /// Converts a request, refusing what cannot be expressed in the service's options.
 fn detect_input(m: pb::DetectRequest) -> Result<(String, DetectInput), Error> {
     let o = m.options.unwrap_or_default();
-    let polarity = o
-        .polarity
-        .filter(|p| !p.is_empty())
-        .map(|p| {
-            Polarity::from_name(&p).ok_or_else(|| {
-                Invalid::new("options.polarity", format!("must be inliers, unexplained or none, got {p:?}"))
-            })
-        })
-        .transpose()?;
+    // proto3 cannot tell an unset string from an empty one: "" means the model's polarity.
+    let polarity = o.polarity.filter(|p| !p.is_empty());
     let options = DetectOptions {
         pairing: convert::pairing_overrides(o.pairing),
         warp: o.warp,

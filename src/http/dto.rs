@@ -71,7 +71,7 @@ pub struct ReferenceDto {
     pub height: u32,
     /// "png" or "jpeg".
     pub format: String,
-    /// Content address in the blob store.
+    /// Content address in the blob store: `images/<first 2 hex digits>/<sha256 hex>`.
     pub blob_key: String,
 }
 

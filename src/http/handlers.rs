@@ -46,7 +46,8 @@ pub async fn get_site(State(app): State<AppState>, Path(site_id): Path<String>) 
 #[utoipa::path(post, path = "/v1/sites/{site_id}/references", tag = "references",
     request_body(content_type = "multipart/form-data", description = "parts `metadata` (JSON) then `image`"),
     responses((status = 201, body = ReferenceDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
-        (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+        (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody),
+        (status = 503, body = ErrorBody)))]
 pub async fn register_reference(
     State(app): State<AppState>,
     Path(site_id): Path<String>,
@@ -62,7 +63,8 @@ pub async fn register_reference(
 /// Each item is stored on its own and gets its own result.
 #[utoipa::path(post, path = "/v1/sites/{site_id}/references/batch", tag = "references",
     request_body(content_type = "multipart/form-data", description = "pairs of parts `metadata` (JSON) then `image`"),
-    responses((status = 200, body = BatchDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 413, body = ErrorBody)))]
+    responses((status = 200, body = BatchDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 413, body = ErrorBody),
+        (status = 503, body = ErrorBody)))]
 pub async fn register_batch(
     State(app): State<AppState>,
     Path(site_id): Path<String>,
@@ -81,6 +83,7 @@ pub async fn register_batch(
 
 /// Filters of a reference listing.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListQuery {
     /// Only this run.
@@ -108,6 +111,7 @@ pub async fn list_references(
 
 /// A radius query.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct NearQuery {
     /// Metres.
@@ -134,7 +138,7 @@ pub async fn query_references(
 
 /// One reference's metadata.
 #[utoipa::path(get, path = "/v1/sites/{site_id}/references/{reference_id}", tag = "references",
-    responses((status = 200, body = ReferenceDto), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = ReferenceDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
 pub async fn get_reference(
     State(app): State<AppState>,
     Path((site_id, reference_id)): Path<(String, String)>,
@@ -144,7 +148,8 @@ pub async fn get_reference(
 
 /// The image of a reference, as registered.
 #[utoipa::path(get, path = "/v1/sites/{site_id}/references/{reference_id}/image", tag = "references",
-    responses((status = 200, content_type = "image/png", description = "the image bytes (PNG or JPEG)"), (status = 404, body = ErrorBody)))]
+    responses((status = 200, content_type = "image/png", description = "the image bytes (PNG or JPEG)"), (status = 400, body = ErrorBody),
+        (status = 404, body = ErrorBody)))]
 pub async fn reference_image(
     State(app): State<AppState>,
     Path((site_id, reference_id)): Path<(String, String)>,
@@ -216,7 +221,8 @@ pub async fn get_change(
 /// An image of a stored change: `mask.png`, `probability.png`, `overlay.png` or `live` (as sent).
 #[utoipa::path(get, path = "/v1/sites/{site_id}/changes/{change_id}/{image}", tag = "changes",
     params(("image" = String, Path, description = "mask.png, probability.png, overlay.png or live")),
-    responses((status = 200, content_type = "image/png", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+    responses((status = 200, content_type = "image/png", body = Vec<u8>), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 503, body = ErrorBody)))]
 pub async fn change_image(
     State(app): State<AppState>,
     Path((site_id, change_id, image)): Path<(String, String, String)>,

@@ -36,8 +36,10 @@ pub struct DetectOptions {
     /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
     /// chosen on its validation data; on when the model does not say).
     pub uncertainty: Option<bool>,
-    /// Attention polarity; default: the one the model was trained with.
-    pub polarity: Option<Polarity>,
+    /// Attention polarity, `inliers`, `unexplained` or `none`; default: the one the model was trained with.
+    /// A name, checked with the other options (an unknown one is `invalid_argument` on both protocols).
+    #[schema(example = "unexplained")]
+    pub polarity: Option<String>,
     /// Threshold on the change confidence, in (0, 1); default: the model's for the scoring in use.
     pub threshold: Option<f32>,
     /// Smallest region kept, pixels (default 16).
@@ -97,7 +99,8 @@ enum StoredFrame {
     Image(Bytes),
 }
 
-fn validate(options: &DetectOptions) -> Result<()> {
+/// Checks the options' values; returns the polarity they ask for (`None`: the model's).
+fn validate(options: &DetectOptions) -> Result<Option<Polarity>> {
     if let Some(t) = options.threshold
         && !(t > 0.0 && t < 1.0)
     {
@@ -112,7 +115,15 @@ fn validate(options: &DetectOptions) -> Result<()> {
         )
         .into());
     }
-    Ok(())
+    options
+        .polarity
+        .as_deref()
+        .map(|p| {
+            Polarity::from_name(p).ok_or_else(|| {
+                Invalid::new("options.polarity", format!("must be inliers, unexplained or none, got {p:?}")).into()
+            })
+        })
+        .transpose()
 }
 
 impl Service {
@@ -127,7 +138,7 @@ impl Service {
         };
         let site_id = SiteId::parse(site)?;
         let captured_at = parse_time("captured_at", &input.captured_at)?;
-        validate(&input.options)?;
+        let requested_polarity = validate(&input.options)?;
         let options = input.options;
         let mut timings = Timings::default();
         let pairing_start = Instant::now();
@@ -156,7 +167,8 @@ impl Service {
             attention: options.attention.unwrap_or(true),
             uncertainty: options.uncertainty.unwrap_or(detector.scoring().uncertainty_product),
         };
-        let polarity = if stages.attention { options.polarity.unwrap_or(detector.polarity()) } else { Polarity::None };
+        let polarity =
+            if stages.attention { requested_polarity.unwrap_or(detector.polarity()) } else { Polarity::None };
         let settings = Settings {
             stages: StageSwitches { attention: polarity != Polarity::None, ..stages },
             polarity,

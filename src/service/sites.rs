@@ -14,6 +14,12 @@ impl Service {
         if name.chars().count() > MAX_SITE_NAME_LEN {
             return Err(Invalid::new("name", format!("must be at most {MAX_SITE_NAME_LEN} characters")).into());
         }
+        // A name is shown on dashboards; a control character has no place there, and PostgreSQL cannot
+        // store U+0000 at all (SQLite can), so both refuse them alike.
+        if let Some((at, c)) = name.chars().enumerate().find(|(_, c)| c.is_control()) {
+            let found = format!("U+{:04X} at character {}", u32::from(c), at + 1);
+            return Err(Invalid::new("name", format!("must not contain control characters, found {found}")).into());
+        }
         let site = Site {
             name: if name.is_empty() { id.to_string() } else { name.to_owned() },
             id,
