@@ -169,10 +169,16 @@ impl Error {
 
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Self {
-        match e {
-            sqlx::Error::PoolTimedOut => Self::Unavailable("database connection pool exhausted".into()),
-            other => Self::internal(other),
+        if crate::storage::database::is_unavailable(&e) {
+            // The cause (host, database name, OS error) is for the log, not for the client.
+            tracing::warn!(error = %e, "database unavailable");
+            let message = match e {
+                sqlx::Error::PoolTimedOut => "no database connection became free in time; retry later",
+                _ => "the database cannot be reached or cannot serve now; retry later",
+            };
+            return Self::Unavailable(message.into());
         }
+        Self::internal(e)
     }
 }
 

@@ -88,7 +88,9 @@ impl Application {
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
-        crate::grpc::set_serving(&health, self.service.models_loaded()).await;
+        let database_ok = self.service.storage().db.ping().await.is_ok();
+        crate::grpc::set_serving(&health, database_ok, self.service.models_loaded()).await;
+        let health = tokio::spawn(report_health(self.service.clone(), health, database_ok, stop_rx.clone()));
         let grpc = tonic::transport::Server::builder()
             .timeout(timeout)
             .layer(crate::grpc::MetricsLayer::new(metrics))
@@ -111,6 +113,7 @@ impl Application {
         })
         .await;
         sweeper.abort();
+        health.abort();
         self.service.storage().db.close().await;
         match drained {
             Ok(result) => result,
@@ -124,6 +127,34 @@ impl Application {
 
 async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
+}
+
+/// How often the gRPC health service re-checks the database.
+const HEALTH_PROBE_INTERVAL: Duration = Duration::from_secs(2);
+
+/// Keeps gRPC health in step with readiness: the database is pinged every [`HEALTH_PROBE_INTERVAL`] and the
+/// services' statuses are set whenever the answer changes from `reported`, so a load balancer that
+/// watches gRPC health stops sending work while `/readyz` says 503.
+async fn report_health(
+    service: Service,
+    reporter: tonic_health::server::HealthReporter,
+    mut reported: bool,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut tick = tokio::time::interval(HEALTH_PROBE_INTERVAL);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = stop.wait_for(|s| *s) => return,
+        }
+        let database_ok = service.storage().db.ping().await.is_ok();
+        if database_ok != reported {
+            tracing::warn!(database_ok, "gRPC health follows the database");
+            crate::grpc::set_serving(&reporter, database_ok, service.models_loaded()).await;
+            reported = database_ok;
+        }
+    }
 }
 
 async fn sweep_periodically(service: Service, config: Config, mut stop: watch::Receiver<bool>) {

@@ -74,3 +74,62 @@ async fn sweeper_removes_only_orphans(backend: Backend) {
 }
 
 on_both_backends!(pairing_answers_the_same_after_a_restart, sweeper_removes_only_orphans);
+
+/// gRPC health of one service, as a load balancer sees it.
+async fn health_of(server: &TestServer, service: &str) -> i32 {
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner().status
+}
+
+/// Waits (at most 60 s: a ping of a cut-off database waits out the pool's acquire timeout) until the
+/// reference map's gRPC health is `status`.
+async fn await_health(server: &TestServer, status: tonic_health::pb::health_check_response::ServingStatus) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while health_of(server, "changedet.v1.ReferenceMap").await != status as i32 {
+        assert!(std::time::Instant::now() < deadline, "gRPC health never became {status:?}");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+}
+
+/// A PostgreSQL server that cannot be reached (here: the connections to it cut) makes requests 503 /
+/// UNAVAILABLE, not 500 / INTERNAL, without the cause in the answer; readiness and gRPC health say so;
+/// once it is back, the same server serves again with nothing lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_that_cannot_be_reached_is_unavailable_until_it_is_back() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    if !common::postgres_available().await {
+        return;
+    }
+    let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
+    let data = TestData::new(Backend::Postgres).await;
+    let mut config = data.config();
+    config.storage.database_url = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
+    assert_ne!(config.storage.database_url, data.database_url, "the proxy is in the path");
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+    await_health(&server, ServingStatus::Serving).await;
+
+    proxy.cut();
+    let (status, body) = server.get_json("/v1/sites/lab").await;
+    assert_eq!((status, body["error"]["code"].as_str()), (503, Some("unavailable")), "{body}");
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains("retry later") && !message.contains("127.0.0.1"), "{message}");
+    let refused =
+        server.grpc().await.get_site(changedet::grpc::pb::GetSiteRequest { site_id: "lab".into() }).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unavailable, "{refused:?}");
+    let (status, ready) = server.get_json("/readyz").await;
+    assert_eq!(status, 503, "{ready}");
+    assert!(ready["database"].as_str().unwrap().starts_with("unavailable") && !ready.to_string().contains("127.0.0.1"));
+    await_health(&server, ServingStatus::NotServing).await;
+
+    proxy.restore();
+    await_health(&server, ServingStatus::Serving).await;
+    let (status, site) = server.get_json("/v1/sites/lab").await;
+    assert_eq!(status, 200, "{site}");
+    server.stop().await;
+}

@@ -59,12 +59,18 @@ pub async fn routes(service: Service) -> anyhow::Result<(Routes, tonic_health::s
     Ok((routes, reporter))
 }
 
-/// Reports health: the reference map serves once the server runs; detection
-/// (and the server as a whole, "") only when both models are loaded.
-pub async fn set_serving(reporter: &tonic_health::server::HealthReporter, models_loaded: bool) {
+/// Reports health as `/readyz` judges readiness: the reference map serves while the database answers;
+/// detection (and the server as a whole, "") only while it does and both models are loaded.
+pub async fn set_serving(reporter: &tonic_health::server::HealthReporter, database_ok: bool, models_loaded: bool) {
     use tonic_health::ServingStatus::{NotServing, Serving};
-    reporter.set_serving::<pb::reference_map_server::ReferenceMapServer<ReferenceMapApi>>().await;
-    let detection = if models_loaded { Serving } else { NotServing };
+    let reference_map = if database_ok { Serving } else { NotServing };
+    reporter
+        .set_service_status(
+            <pb::reference_map_server::ReferenceMapServer<ReferenceMapApi> as tonic::server::NamedService>::NAME,
+            reference_map,
+        )
+        .await;
+    let detection = if database_ok && models_loaded { Serving } else { NotServing };
     reporter
         .set_service_status(
             <pb::change_detection_server::ChangeDetectionServer<ChangeDetectionApi> as tonic::server::NamedService>::NAME,

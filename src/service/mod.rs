@@ -123,7 +123,11 @@ impl Service {
     pub async fn readiness(&self) -> Readiness {
         let database = match self.inner.storage.db.ping().await {
             Ok(()) => "ok".to_owned(),
-            Err(e) => format!("unavailable: {e}"),
+            Err(e) => {
+                // The cause names hosts and databases: the log's, not the (unauthenticated) answer's.
+                tracing::warn!(error = %e, "readiness: database unavailable");
+                "unavailable (the cause is in the server log)".to_owned()
+            }
         };
         Readiness {
             ready: database == "ok" && self.inner.runtime.loaded && self.models_loaded(),

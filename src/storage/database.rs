@@ -100,6 +100,39 @@ fn redact(url: &str) -> String {
     }
 }
 
+/// Whether an error says the database cannot be reached or cannot serve now, as opposed to a fault in
+/// the request or in the service: the connection broke or was refused, the pool had none to give, the
+/// server is shutting down, starting or out of resources, or (SQLite) the file stayed locked, full or
+/// unreadable. A client should retry these later (503 / UNAVAILABLE), not report a bug.
+pub fn is_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_)
+        | sqlx::Error::WorkerCrashed => true,
+        sqlx::Error::Database(db) => {
+            let sqlite = db.try_downcast_ref::<sqlx::sqlite::SqliteError>().is_some();
+            db.code().is_some_and(|code| if sqlite { sqlite_unavailable(&code) } else { postgres_unavailable(&code) })
+        }
+        _ => false,
+    }
+}
+
+/// PostgreSQL SQLSTATEs of a server that cannot serve now: class 08 (connection exception), 53 (insufficient
+/// resources: disk full, out of memory, too many connections), 57P01–57P05 (shutting down, crashed, not yet
+/// accepting connections, …) and 55000, with which a database that refuses connections
+/// (`ALLOW_CONNECTIONS false`) answers the login.
+fn postgres_unavailable(sqlstate: &str) -> bool {
+    sqlstate.starts_with("08") || sqlstate.starts_with("53") || sqlstate.starts_with("57P") || sqlstate == "55000"
+}
+
+/// SQLite extended result codes whose primary code (the low byte) is BUSY (5), LOCKED (6), IOERR (10),
+/// FULL (13) or CANTOPEN (14).
+fn sqlite_unavailable(code: &str) -> bool {
+    code.parse::<u32>().is_ok_and(|c| matches!(c & 0xff, 5 | 6 | 10 | 13 | 14))
+}
+
 /// Whether an error is a violation of a unique constraint.
 pub(super) fn is_unique_violation(e: &sqlx::Error) -> bool {
     matches!(e, sqlx::Error::Database(db) if db.is_unique_violation())
@@ -108,6 +141,22 @@ pub(super) fn is_unique_violation(e: &sqlx::Error) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn codes_of_a_database_that_cannot_serve_now_are_told_from_faults() {
+        for sqlstate in ["08006", "08001", "53300", "53100", "57P01", "57P03", "55000"] {
+            assert!(postgres_unavailable(sqlstate), "{sqlstate}");
+        }
+        for sqlstate in ["23505", "42P01", "22P02", "40001", "22021"] {
+            assert!(!postgres_unavailable(sqlstate), "{sqlstate}");
+        }
+        for code in ["5", "517", "6", "10", "266", "13", "14"] {
+            assert!(sqlite_unavailable(code), "{code}");
+        }
+        for code in ["1", "19", "2067", "787", "11"] {
+            assert!(!sqlite_unavailable(code), "{code}");
+        }
+    }
 
     #[test]
     fn sqlite_urls_create_the_file() {

@@ -7,7 +7,7 @@
 //! which [`Storage::sweep_orphans`] removes later; never a row without a blob.
 
 mod blobs;
-mod database;
+pub(crate) mod database;
 mod detections;
 mod references;
 mod sites;
