@@ -17,7 +17,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
 use crate::inference::{Models, init_runtime};
-use crate::service::{Admission, Service};
+use crate::service::{Admission, Service, Settings};
 use crate::storage::Storage;
 use crate::telemetry::Metrics;
 
@@ -47,9 +47,14 @@ impl Application {
             Duration::from_millis(server.admission_wait_ms),
             server.retry_after_s,
         );
-        let service =
-            Service::new(storage, config.limits.clone(), config.pairing, config.attention, runtime, models, admission)
-                .await?;
+        let request_timeout = Duration::from_secs(server.request_timeout_s);
+        let settings = Settings {
+            limits: config.limits.clone(),
+            pairing: config.pairing,
+            attention: config.attention,
+            batch_time_limit: batch_time_limit(request_timeout),
+        };
+        let service = Service::new(storage, settings, runtime, models, admission).await?;
         let http = TcpListener::bind(config.server.http_addr)
             .await
             .with_context(|| format!("binding HTTP on {}", config.server.http_addr))?;
@@ -127,6 +132,12 @@ impl Application {
 
 async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
+}
+
+/// A batch's time limit: the request's, less a tenth (at most a second) in which to answer with what it
+/// stored before the transport's limit would cut it off.
+fn batch_time_limit(request_timeout: Duration) -> Duration {
+    request_timeout - (request_timeout / 10).min(Duration::from_secs(1))
 }
 
 /// How often the gRPC health service re-checks the database.

@@ -433,3 +433,62 @@ async fn a_batch_broken_off_part_way_answers_the_items_it_stored() {
     assert_eq!(listed["references"].as_array().unwrap().len(), 1);
     server.stop().await;
 }
+
+/// A batch still open when its time limit (the request's less a tenth) passes is answered with the items
+/// it stored and `aborted` `unavailable`, before the transport's limit would cut it off with a bare 503
+/// (HTTP) or CANCELLED (gRPC) that hides what was stored. Here the client stalls after its first item.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_that_runs_out_of_time_answers_the_items_it_stored() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let mut config = data.config();
+    config.server.request_timeout_s = 2;
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+
+    // HTTP: the form's first item, then nothing more of the body its length announces.
+    let image = jpeg(16, 16, 1);
+    let first = raw_form(
+        "/v1/sites/lab/references/batch",
+        &[("metadata", metadata("a", 0, 0.0, 0.0, 0.0).to_string().as_bytes()), ("image", &image)],
+    );
+    let head_end = first.windows(4).position(|w| w == b"\r\n\r\n").unwrap() + 4;
+    let head = String::from_utf8(first[..head_end].to_vec()).unwrap();
+    let length = first.len() - head_end;
+    let mut stalled = head.replace(&format!("Content-Length: {length}"), "Content-Length: 1000000").into_bytes();
+    // The first item and the next part's boundary, which ends it; the next part never comes.
+    let body = &first[head_end..];
+    stalled.extend_from_slice(body.strip_suffix(b"--raw-form-boundary--\r\n").unwrap());
+    stalled.extend_from_slice(b"--raw-form-boundary\r\n");
+    let address = server.http.trim_start_matches("http://");
+    let mut connection = tokio::net::TcpStream::connect(address).await.unwrap();
+    let started = std::time::Instant::now();
+    let (status, answer, _) = exchange(&mut connection, &stalled).await;
+    let waited = started.elapsed();
+    assert_eq!(status, 200, "{answer}");
+    let answer: Value = serde_json::from_str(&answer).unwrap();
+    assert_eq!((answer["registered"].as_u64(), answer["failed"].as_u64()), (Some(1), Some(0)), "{answer}");
+    assert_eq!(answer["aborted"]["code"], "unavailable", "{answer}");
+    assert!(answer["aborted"]["message"].as_str().unwrap().contains("time limit of 1.8 s"), "{answer}");
+    assert!(waited >= std::time::Duration::from_millis(1700), "answered after {waited:?}");
+
+    // gRPC: the stream's first item, then the client holds the stream open past the limit.
+    let (send, items) = tokio::sync::mpsc::channel(1);
+    send.send(grpc_item("b", 0, at(0.0, 1.0, 0.0), jpeg(16, 16, 2))).await.unwrap();
+    let answer = server
+        .grpc()
+        .await
+        .register_references(tokio_stream::wrappers::ReceiverStream::new(items))
+        .await
+        .expect("answered, not cancelled")
+        .into_inner();
+    drop(send);
+    assert_eq!((answer.registered, answer.failed), (1, 0), "{answer:?}");
+    let aborted = answer.aborted.expect("the time limit is reported");
+    assert_eq!(aborted.code, "unavailable", "{aborted:?}");
+
+    for run in ["a", "b"] {
+        let (_, listed) = server.get_json(&format!("/v1/sites/lab/references?run_id={run}")).await;
+        assert_eq!(listed["references"].as_array().unwrap().len(), 1, "run {run}: {listed}");
+    }
+    server.stop().await;
+}

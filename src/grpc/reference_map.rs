@@ -88,10 +88,14 @@ impl ReferenceMap for ReferenceMapApi {
                     format!("every item of a stream must name site {site}, got {:?}", m.site_id),
                 )))
             };
-            batch.add(item).await;
-            match stream.next().await.transpose() {
-                Ok(following) => next = following,
-                Err(status) => read = Err(stream_break(&status, &self.service)),
+            if !batch.add(item).await {
+                read = Err(batch.time_limit().error());
+                break;
+            }
+            match batch.time_limit().within(async { Ok(stream.next().await) }).await.map(Option::transpose) {
+                Ok(Ok(following)) => next = following,
+                Ok(Err(status)) => read = Err(stream_break(&status, &self.service)),
+                Err(out_of_time) => read = Err(out_of_time),
             }
         }
         let outcome = batch.finish_after(read)?;

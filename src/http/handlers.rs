@@ -72,10 +72,12 @@ pub async fn register_batch(
 ) -> Result<Json<BatchDto>> {
     let caller = Caller::anonymous();
     let limits = app.service.limits().clone();
-    let batch = tokio::sync::Mutex::new(Batch::start(&app.service, &caller, &site_id)?);
+    let batch = Batch::start(&app.service, &caller, &site_id)?;
+    let time = Some(batch.time_limit());
+    let batch = tokio::sync::Mutex::new(batch);
     let shared = &batch;
-    let read = read_items(form, limits.max_image_bytes, limits.max_batch_bytes, |item| async move {
-        shared.lock().await.add(item).await;
+    let read = read_items(form, limits.max_image_bytes, limits.max_batch_bytes, time, |item| async move {
+        shared.lock().await.add(item).await
     })
     .await;
     Ok(Json(batch.into_inner().finish_after(read.map(|_| ()))?.into()))

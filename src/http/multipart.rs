@@ -17,7 +17,7 @@ use super::detection_dto::DetectMetadataDto;
 use super::dto::RegisterMetadataDto;
 use super::error::multipart_error;
 use crate::error::{Error, Result};
-use crate::service::{DetectInput, RegisterInput};
+use crate::service::{DetectInput, RegisterInput, TimeLimit};
 
 /// Reads one part's bytes. The outer error is a fault of the body (the form
 /// cannot be read on); the inner one refuses this part alone, as soon as it
@@ -67,28 +67,49 @@ async fn discard_rest<T>(form: &mut Multipart, read: Result<T>) -> Result<T> {
 /// (metadata, image) pair completes. A structural fault (unknown part, an
 /// image without metadata, a missing last image) fails the whole form; a bad
 /// metadata JSON is handed to `each` as that item's error.
-pub async fn read_items<F, Fut>(mut form: Multipart, image_limit: usize, body_limit: usize, each: F) -> Result<usize>
+///
+/// `each` answers whether to read on. With a `time` limit (a batch), reading stops with its error once
+/// `each` says no or the next part does not arrive in time; what is left of the form is then not read
+/// (there is no time left to read it).
+pub async fn read_items<F, Fut>(
+    mut form: Multipart,
+    image_limit: usize,
+    body_limit: usize,
+    time: Option<TimeLimit>,
+    each: F,
+) -> Result<usize>
 where
     F: FnMut(Result<RegisterInput>) -> Fut,
-    Fut: std::future::Future<Output = ()>,
+    Fut: std::future::Future<Output = bool>,
 {
-    let read = read_items_from(&mut form, image_limit, body_limit, each).await;
-    discard_rest(&mut form, read).await
+    let read = read_items_from(&mut form, image_limit, body_limit, time, each).await;
+    if time.is_some_and(|t| t.passed()) { read } else { discard_rest(&mut form, read).await }
+}
+
+/// `read`, or the time limit's error if it passes first.
+async fn within<T>(time: Option<TimeLimit>, read: impl Future<Output = Result<T>>) -> Result<T> {
+    match time {
+        Some(time) => time.within(read).await,
+        None => read.await,
+    }
 }
 
 async fn read_items_from<F, Fut>(
     form: &mut Multipart,
     image_limit: usize,
     body_limit: usize,
+    time: Option<TimeLimit>,
     mut each: F,
 ) -> Result<usize>
 where
     F: FnMut(Result<RegisterInput>) -> Fut,
-    Fut: std::future::Future<Output = ()>,
+    Fut: std::future::Future<Output = bool>,
 {
     let mut pending: Option<Result<RegisterMetadataDto>> = None;
     let mut items = 0;
-    while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, body_limit))? {
+    while let Some(field) =
+        within(time, async { form.next_field().await.map_err(|e| multipart_error(e, body_limit)) }).await?
+    {
         let name = field.name().unwrap_or_default().to_owned();
         match name.as_str() {
             "metadata" => {
@@ -97,20 +118,23 @@ where
                         "part `metadata` follows another `metadata` without an `image` between".into(),
                     ));
                 }
-                let bytes = read_part(field, "metadata", MAX_METADATA_BYTES, body_limit).await??;
+                let bytes = within(time, read_part(field, "metadata", MAX_METADATA_BYTES, body_limit)).await??;
                 pending = Some(parse_metadata(&bytes));
             }
             "image" => {
                 let metadata = pending
                     .take()
                     .ok_or_else(|| Error::MalformedRequest("missing part `metadata` before part `image`".into()))?;
-                let image = read_part(field, "image", image_limit, body_limit).await?;
+                let image = within(time, read_part(field, "image", image_limit, body_limit)).await?;
                 let item = match (metadata, image) {
                     (Ok(metadata), Ok(image)) => Ok(input(metadata, image)),
                     (Err(e), _) | (_, Err(e)) => Err(e),
                 };
-                each(item).await;
+                let read_on = each(item).await;
                 items += 1;
+                if !read_on && let Some(time) = time {
+                    return Err(time.error());
+                }
             }
             other => {
                 return Err(Error::MalformedRequest(format!(
@@ -180,9 +204,9 @@ async fn read_detection_from(form: &mut Multipart, image_limit: usize, body_limi
 /// Reads exactly one (metadata, image) pair.
 pub async fn read_single(form: Multipart, image_limit: usize, body_limit: usize) -> Result<RegisterInput> {
     let mut item = None;
-    let count = read_items(form, image_limit, body_limit, |i| {
+    let count = read_items(form, image_limit, body_limit, None, |i| {
         item.get_or_insert(i);
-        std::future::ready(())
+        std::future::ready(true)
     })
     .await?;
     if count > 1 {

@@ -12,10 +12,51 @@
 //! batch is answered too, with those items' outcomes and the break as
 //! `aborted`, so that the client knows what to resend. A break before the
 //! first item refuses the request as a whole (nothing was stored).
+//!
+//! A batch that runs long is such a break too. It has a [`TimeLimit`] a little shorter than the request's:
+//! once it has passed, the batch reads no further item, an item waiting for a CPU worker or for its site's
+//! writer gives up (not stored), and the batch answers with what it stored, before the transport's own
+//! time limit would cut it off with a bare 503 that hides what was stored.
+
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use super::{Caller, RegisterInput, Service};
 use crate::domain::{Reference, SiteId};
 use crate::error::{Error, Result};
+
+/// When a batch must stop: a deadline, and the limit it came from (for the message).
+#[derive(Debug, Clone, Copy)]
+pub struct TimeLimit {
+    deadline: Instant,
+    limit: Duration,
+}
+
+impl TimeLimit {
+    /// `limit` from now.
+    pub fn starting_now(limit: Duration) -> Self {
+        Self { deadline: Instant::now() + limit, limit }
+    }
+
+    /// Whether the deadline has passed.
+    pub fn passed(&self) -> bool {
+        Instant::now() >= self.deadline
+    }
+
+    /// What is said of what the deadline stopped.
+    pub fn error(&self) -> Error {
+        Error::Unavailable(format!(
+            "the batch ran out of its time limit of {:.1} s; nothing after the last item answered was stored",
+            self.limit.as_secs_f64()
+        ))
+    }
+
+    /// `work`'s result, or [`TimeLimit::error`] if the deadline comes first (`work` is then dropped).
+    pub async fn within<T>(&self, work: impl Future<Output = Result<T>>) -> Result<T> {
+        tokio::time::timeout_at(self.deadline, work).await.unwrap_or_else(|_| Err(self.error()))
+    }
+}
 
 /// The outcome of one item.
 #[derive(Debug)]
@@ -32,13 +73,20 @@ pub struct Batch<'a> {
     caller: &'a Caller,
     site: String,
     outcomes: Vec<ItemOutcome>,
+    time: TimeLimit,
 }
 
 impl<'a> Batch<'a> {
     /// Starts a batch; fails at once if the site does not exist.
     pub fn start(service: &'a Service, caller: &'a Caller, site: &str) -> Result<Self> {
         service.inner.indexes.get(&SiteId::parse(site)?)?;
-        Ok(Self { service, caller, site: site.to_owned(), outcomes: Vec::new() })
+        let time = TimeLimit::starting_now(service.inner.batch_time_limit);
+        Ok(Self { service, caller, site: site.to_owned(), outcomes: Vec::new(), time })
+    }
+
+    /// The batch's time limit, which the adapters' reads of the next item are bounded by too.
+    pub fn time_limit(&self) -> TimeLimit {
+        self.time
     }
 
     /// The batch's answer once reading stopped, `read` saying how.
@@ -49,19 +97,23 @@ impl<'a> Batch<'a> {
         }
     }
 
-    /// Registers the next item (or records why it could not even be read).
-    pub async fn add(&mut self, item: Result<RegisterInput>) {
+    /// Registers the next item (or records why it could not even be read); `false` once the batch is out
+    /// of time, when the adapter must stop reading and finish with [`TimeLimit::error`].
+    pub async fn add(&mut self, item: Result<RegisterInput>) -> bool {
         let position = u32::try_from(self.outcomes.len()).unwrap_or(u32::MAX);
         let limit = self.service.limits().max_batch_items;
         let result = if self.outcomes.len() >= limit {
             Err(Error::TooManyItems { limit })
         } else {
             match item {
-                Ok(input) => self.service.register_reference(self.caller, &self.site, input).await,
+                Ok(input) => {
+                    self.service.register_reference_within(self.caller, &self.site, input, Some(&self.time)).await
+                }
                 Err(e) => Err(e),
             }
         };
         self.outcomes.push(ItemOutcome { position, result });
+        !self.time.passed()
     }
 }
 

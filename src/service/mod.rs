@@ -20,7 +20,7 @@ mod sites;
 use std::sync::Arc;
 
 pub use admission::Admission;
-pub use batch::{Batch, BatchOutcome, ItemOutcome};
+pub use batch::{Batch, BatchOutcome, ItemOutcome, TimeLimit};
 pub use changes::ChangeImage;
 pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
 pub use image_check::{CheckedImage, decode_image};
@@ -70,6 +70,8 @@ struct Inner {
     cpu: Admission,
     runtime: RuntimeInfo,
     models: Arc<Models>,
+    /// How long a batch registration may take (see [`batch`]).
+    batch_time_limit: std::time::Duration,
 }
 
 /// What `/readyz` reports.
@@ -85,22 +87,34 @@ pub struct Readiness {
     pub models: Vec<ModelInfo>,
 }
 
+/// What the configuration decides of the service's behaviour.
+pub struct Settings {
+    /// Input limits.
+    pub limits: LimitsConfig,
+    /// Pairing's defaults.
+    pub pairing: PairingParams,
+    /// Stage 2's settings.
+    pub attention: AttentionConfig,
+    /// How long a batch registration may take (see [`batch`]).
+    pub batch_time_limit: std::time::Duration,
+}
+
 impl Service {
     /// Builds the service over opened storage, loading the pose index from SQL.
     pub async fn new(
         storage: Storage,
-        limits: LimitsConfig,
-        pairing: PairingParams,
-        attention: AttentionConfig,
+        settings: Settings,
         runtime: RuntimeInfo,
         models: Models,
         cpu: Admission,
     ) -> anyhow::Result<Self> {
+        let Settings { limits, pairing, attention, batch_time_limit } = settings;
         let indexes = SiteIndexes::load(&storage.db).await?;
         let models = Arc::new(models);
         let grids = GridCache::new(attention.reference_grid_cache);
         let attention = attention.params();
-        let inner = Inner { storage, indexes, limits, pairing, attention, grids, cpu, runtime, models };
+        let inner =
+            Inner { storage, indexes, limits, pairing, attention, grids, cpu, runtime, models, batch_time_limit };
         Ok(Self { inner: Arc::new(inner) })
     }
 
@@ -139,7 +153,20 @@ impl Service {
 
     /// Runs CPU-heavy work on the blocking pool once admitted (see [`Admission`]).
     async fn run_cpu<T: Send + 'static>(&self, work: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
-        let _permit = self.inner.cpu.admit().await?;
+        self.run_cpu_within(None, work).await
+    }
+
+    /// [`Service::run_cpu`] whose wait for a worker also ends when `limit` passes; work once started runs
+    /// to its end (its worker stays taken until then).
+    async fn run_cpu_within<T: Send + 'static>(
+        &self,
+        limit: Option<&TimeLimit>,
+        work: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let _permit = match limit {
+            Some(limit) => limit.within(self.inner.cpu.admit()).await?,
+            None => self.inner.cpu.admit().await?,
+        };
         tokio::task::spawn_blocking(work).await.map_err(Error::internal)?
     }
 

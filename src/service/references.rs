@@ -4,7 +4,7 @@ use bytes::Bytes;
 use chrono::{DateTime, Utc};
 use uuid::Uuid;
 
-use super::{Caller, Service, decode_image};
+use super::{Caller, Service, TimeLimit, decode_image};
 use crate::domain::{Invalid, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
 
@@ -79,6 +79,18 @@ impl Service {
     /// patch descriptors computed (when a descriptor model is loaded), both
     /// blobs written, then the row committed and the index updated.
     pub async fn register_reference(&self, caller: &Caller, site: &str, input: RegisterInput) -> Result<Reference> {
+        self.register_reference_within(caller, site, input, None).await
+    }
+
+    /// [`Service::register_reference`] that gives up, storing nothing, if `limit` passes while it waits for
+    /// a CPU worker or for the site's writer (the work itself and the insert are never cut short).
+    pub(super) async fn register_reference_within(
+        &self,
+        caller: &Caller,
+        site: &str,
+        input: RegisterInput,
+        limit: Option<&TimeLimit>,
+    ) -> Result<Reference> {
         let site = SiteId::parse(site)?;
         let index = self.inner.indexes.get(&site)?;
         let run = RunId::parse(&input.run_id)?;
@@ -88,7 +100,7 @@ impl Service {
         let image = input.image.clone();
         let models = self.inner.models.clone();
         let (checked, descriptors) = self
-            .run_cpu(move || {
+            .run_cpu_within(limit, move || {
                 let (checked, rgb) = decode_image(&image, &limits)?;
                 let descriptors = models.descriptor.as_ref().map(|d| d.describe(&rgb)).transpose();
                 Ok((checked, descriptors.map_err(|e| Error::internal(anyhow::anyhow!(e)))?))
@@ -113,7 +125,11 @@ impl Service {
             blob_key,
             descriptor_key,
         };
-        let _gate = index.writer.lock().await;
+        let gate = index.writer.lock();
+        let _gate = match limit {
+            Some(limit) => limit.within(async { Ok(gate.await) }).await?,
+            None => gate.await,
+        };
         self.inner.storage.db.insert_reference(&reference).await?;
         index.map.write().expect("site index lock poisoned").insert(
             reference.id,
