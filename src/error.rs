@@ -172,11 +172,7 @@ impl From<sqlx::Error> for Error {
         if crate::storage::database::is_unavailable(&e) {
             // The cause (host, database name, OS error) is for the log, not for the client.
             tracing::warn!(error = %e, "database unavailable");
-            let message = match e {
-                sqlx::Error::PoolTimedOut => "no database connection became free in time; retry later",
-                _ => "the database cannot be reached or cannot serve now; retry later",
-            };
-            return Self::Unavailable(message.into());
+            return Self::Unavailable("the database cannot be reached or cannot serve now; retry later".into());
         }
         Self::internal(e)
     }

@@ -17,7 +17,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
 use crate::inference::{Models, init_runtime};
-use crate::service::{Admission, Service, Settings};
+use crate::service::{Admission, Service, Settings, TimeLimit};
 use crate::storage::Storage;
 use crate::telemetry::Metrics;
 
@@ -52,7 +52,7 @@ impl Application {
             limits: config.limits.clone(),
             pairing: config.pairing,
             attention: config.attention,
-            batch_time_limit: batch_time_limit(request_timeout),
+            batch_time_limit: TimeLimit::leaving_time_to_answer(request_timeout),
         };
         let service = Service::new(storage, settings, runtime, models, admission).await?;
         let http = TcpListener::bind(config.server.http_addr)
@@ -134,14 +134,12 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-/// A batch's time limit: the request's, less a tenth (at most a second) in which to answer with what it
-/// stored before the transport's limit would cut it off.
-fn batch_time_limit(request_timeout: Duration) -> Duration {
-    request_timeout - (request_timeout / 10).min(Duration::from_secs(1))
-}
-
 /// How often the gRPC health service re-checks the database.
 const HEALTH_PROBE_INTERVAL: Duration = Duration::from_secs(2);
+
+/// How long a health ping may wait (a database that does not answer would otherwise hold it for the pool's
+/// 10 s acquire timeout); a pool busy for this long is as good as unavailable to new work.
+const HEALTH_PROBE_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// Keeps gRPC health in step with readiness: the database is pinged every [`HEALTH_PROBE_INTERVAL`] and the
 /// services' statuses are set whenever the answer changes from `reported`, so a load balancer that
@@ -159,7 +157,8 @@ async fn report_health(
             _ = tick.tick() => {}
             _ = stop.wait_for(|s| *s) => return,
         }
-        let database_ok = service.storage().db.ping().await.is_ok();
+        let database_ok =
+            tokio::time::timeout(HEALTH_PROBE_TIMEOUT, service.storage().db.ping()).await.is_ok_and(|r| r.is_ok());
         if database_ok != reported {
             tracing::warn!(database_ok, "gRPC health follows the database");
             crate::grpc::set_serving(&reporter, database_ok, service.models_loaded()).await;

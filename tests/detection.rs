@@ -160,8 +160,14 @@ async fn detects_stores_and_serves_results(backend: Backend) {
         let stored_mask = get("mask.png").await.unwrap();
         assert_eq!(stored_mask.headers()["content-type"], "image/png");
         assert_eq!(image::load_from_memory(&stored_mask.bytes().await.unwrap()).unwrap().into_luma8(), mask);
-        let overlay = image::load_from_memory(&get("overlay.png").await.unwrap().bytes().await.unwrap()).unwrap();
+        let overlay = get("overlay.png").await.unwrap();
+        let etag = overlay.headers()["etag"].to_str().unwrap().to_owned();
+        assert_eq!(etag, format!("\"{id}/overlay.png\""));
+        let overlay = image::load_from_memory(&overlay.bytes().await.unwrap()).unwrap();
         assert_eq!((overlay.width(), overlay.height()), (640, 480));
+        let url = server.url(&format!("/v1/sites/{SITE}/changes/{id}/overlay.png"));
+        let cached = server.client.get(&url).header("if-none-match", &etag).send().await.unwrap();
+        assert_eq!(cached.status(), 304, "an overlay the client has is not drawn again");
         assert_eq!(get("live").await.unwrap().bytes().await.unwrap().to_vec(), file(&frame.rgb));
         assert_eq!(get("nope.png").await.unwrap().status(), 404);
     }

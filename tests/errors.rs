@@ -441,7 +441,7 @@ async fn a_batch_broken_off_part_way_answers_the_items_it_stored() {
 async fn a_batch_that_runs_out_of_time_answers_the_items_it_stored() {
     let data = TestData::new(Backend::Sqlite).await;
     let mut config = data.config();
-    config.server.request_timeout_s = 2;
+    config.server.request_timeout_s = 5;
     let server = TestServer::start(config).await;
     server.create_site("lab").await;
 
@@ -454,11 +454,17 @@ async fn a_batch_that_runs_out_of_time_answers_the_items_it_stored() {
     let head_end = first.windows(4).position(|w| w == b"\r\n\r\n").unwrap() + 4;
     let head = String::from_utf8(first[..head_end].to_vec()).unwrap();
     let length = first.len() - head_end;
-    let mut stalled = head.replace(&format!("Content-Length: {length}"), "Content-Length: 1000000").into_bytes();
-    // The first item and the next part's boundary, which ends it; the next part never comes.
+    // The first item and the next part's boundary, which ends it; the rest of the form (a second item's
+    // metadata part of 200 kB) comes only after the answer.
     let body = &first[head_end..];
-    stalled.extend_from_slice(body.strip_suffix(b"--raw-form-boundary--\r\n").unwrap());
-    stalled.extend_from_slice(b"--raw-form-boundary\r\n");
+    let mut sent = body.strip_suffix(b"--raw-form-boundary--\r\n").unwrap().to_vec();
+    sent.extend_from_slice(b"--raw-form-boundary\r\n");
+    let mut rest = b"Content-Disposition: form-data; name=\"metadata\"\r\n\r\n".to_vec();
+    rest.extend_from_slice(&vec![b' '; 200_000]);
+    rest.extend_from_slice(b"\r\n--raw-form-boundary--\r\n");
+    let announced = format!("Content-Length: {}", sent.len() + rest.len());
+    let mut stalled = head.replace(&format!("Content-Length: {length}"), &announced).into_bytes();
+    stalled.extend_from_slice(&sent);
     let address = server.http.trim_start_matches("http://");
     let mut connection = tokio::net::TcpStream::connect(address).await.unwrap();
     let started = std::time::Instant::now();
@@ -468,23 +474,26 @@ async fn a_batch_that_runs_out_of_time_answers_the_items_it_stored() {
     let answer: Value = serde_json::from_str(&answer).unwrap();
     assert_eq!((answer["registered"].as_u64(), answer["failed"].as_u64()), (Some(1), Some(0)), "{answer}");
     assert_eq!(answer["aborted"]["code"], "unavailable", "{answer}");
-    assert!(answer["aborted"]["message"].as_str().unwrap().contains("time limit of 1.8 s"), "{answer}");
-    assert!(waited >= std::time::Duration::from_millis(1700), "answered after {waited:?}");
+    assert!(answer["aborted"]["message"].as_str().unwrap().contains("time limit of 4.5 s"), "{answer}");
+    assert!(waited >= std::time::Duration::from_millis(4400), "answered after {waited:?}");
+    // The rest of the upload is read behind the answer: the client can finish it, and the connection
+    // serves its next request.
+    tokio::io::AsyncWriteExt::write_all(&mut connection, &rest).await.expect("the rest of the upload is read");
+    let (status, body, _) = exchange(&mut connection, b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n").await;
+    assert_eq!(status, 200, "{body}");
 
-    // gRPC: the stream's first item, then the client holds the stream open past the limit.
+    // gRPC: the stream's first item, then the client holds the stream open past its own deadline (3 s,
+    // sooner than the server's), which the batch answers before: 3 s less a tenth.
     let (send, items) = tokio::sync::mpsc::channel(1);
     send.send(grpc_item("b", 0, at(0.0, 1.0, 0.0), jpeg(16, 16, 2))).await.unwrap();
-    let answer = server
-        .grpc()
-        .await
-        .register_references(tokio_stream::wrappers::ReceiverStream::new(items))
-        .await
-        .expect("answered, not cancelled")
-        .into_inner();
+    let mut call = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(items));
+    call.set_timeout(std::time::Duration::from_secs(3));
+    let answer = server.grpc().await.register_references(call).await.expect("answered, not cancelled").into_inner();
     drop(send);
     assert_eq!((answer.registered, answer.failed), (1, 0), "{answer:?}");
     let aborted = answer.aborted.expect("the time limit is reported");
     assert_eq!(aborted.code, "unavailable", "{aborted:?}");
+    assert!(aborted.message.contains("time limit of 2.7 s"), "{aborted:?}");
 
     for run in ["a", "b"] {
         let (_, listed) = server.get_json(&format!("/v1/sites/lab/references?run_id={run}")).await;

@@ -95,9 +95,23 @@ async fn references_are_listed_queried_fetched_and_deleted(backend: Backend) {
 
     let first = &page["references"][0];
     let id = first["id"].as_str().unwrap();
-    let image = server.client.get(server.url(&format!("/v1/sites/lab/references/{id}/image"))).send().await.unwrap();
+    let image_url = server.url(&format!("/v1/sites/lab/references/{id}/image"));
+    let image = server.client.get(&image_url).send().await.unwrap();
     assert_eq!(image.headers()["content-type"], "image/jpeg");
+    assert_eq!(image.headers()["cache-control"], "private, max-age=31536000, immutable");
+    let etag = image.headers()["etag"].to_str().unwrap().to_owned();
+    assert_eq!(etag, format!("\"{id}\""));
     assert_eq!(image.bytes().await.unwrap().to_vec(), jpeg(64, 48, 0));
+    // A stored image never changes: a conditional request naming its tag is answered 304 without it.
+    let again = server.client.get(&image_url).header("if-none-match", format!("W/\"x\", {etag}")).send().await.unwrap();
+    assert_eq!((again.status().as_u16(), again.headers()["etag"].to_str().unwrap()), (304, etag.as_str()));
+    assert!(again.bytes().await.unwrap().is_empty());
+    let other = server.client.get(&image_url).header("if-none-match", "\"another\"").send().await.unwrap();
+    assert_eq!(other.status(), 200);
+    let unknown = uuid::Uuid::new_v4();
+    let gone = server.client.get(server.url(&format!("/v1/sites/lab/references/{unknown}/image")));
+    let gone = gone.header("if-none-match", "*").send().await.unwrap();
+    assert_eq!(gone.status(), 404, "a conditional request for what does not exist is still 404");
     let via_grpc = grpc
         .get_reference_image(pb::GetReferenceImageRequest { site_id: "lab".into(), reference_id: id.into() })
         .await
@@ -382,10 +396,10 @@ async fn grpc_calls_are_counted_by_method_and_code(server: &TestServer, channel:
     assert_eq!(unknown.code(), tonic::Code::Unimplemented);
 
     let expected = [
-        ("grpc.health.v1.Health", "Check", "Ok", 2),
+        ("grpc.health.v1.Health", "Check", "OK", 2),
         ("changedet.v1.ReferenceMap", "GetSite", "NotFound", 1),
-        ("changedet.v1.ReferenceMap", "CreateSite", "Ok", 1),
-        ("changedet.v1.ReferenceMap", "RegisterReferences", "Ok", 1),
+        ("changedet.v1.ReferenceMap", "CreateSite", "OK", 1),
+        ("changedet.v1.ReferenceMap", "RegisterReferences", "OK", 1),
         ("unmatched", "unmatched", "Unimplemented", 1),
     ];
     let counted = |metrics: &str, (service, method, code, n): (&str, &str, &str, u32)| {

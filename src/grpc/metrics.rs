@@ -9,8 +9,12 @@
 //! `Cancelled`, what tonic answers in that case. A stream is one call, timed from its request to its end.
 //!
 //! Unknown services and methods are answered `Unimplemented` by tonic's router; their paths are client
-//! input, so such calls are counted under `unmatched` rather than one label per path. Our own services
-//! never answer `Unimplemented` to a method they have.
+//! input, so every `Unimplemented` call is counted under `unmatched` rather than one label per path. (Our
+//! handlers never answer it; tonic does too for a known method called with a compression it does not
+//! support, which is then `unmatched` as well.)
+//!
+//! Codes are labelled with the names other gRPC Prometheus exporters use (`OK`, `Canceled`,
+//! `InvalidArgument`, …: Go's `codes.Code.String()`), so that existing dashboards apply.
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -103,7 +107,30 @@ impl Drop for Call {
             Code::Unimplemented => ("unmatched", "unmatched"),
             _ => self.path.trim_start_matches('/').split_once('/').unwrap_or(("unmatched", "unmatched")),
         };
-        self.metrics.record_grpc(service, method, &format!("{code:?}"), self.started.elapsed().as_secs_f64());
+        self.metrics.record_grpc(service, method, code_label(code), self.started.elapsed().as_secs_f64());
+    }
+}
+
+/// The label of a status code, as other gRPC exporters name it.
+fn code_label(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "Canceled",
+        Code::Unknown => "Unknown",
+        Code::InvalidArgument => "InvalidArgument",
+        Code::DeadlineExceeded => "DeadlineExceeded",
+        Code::NotFound => "NotFound",
+        Code::AlreadyExists => "AlreadyExists",
+        Code::PermissionDenied => "PermissionDenied",
+        Code::ResourceExhausted => "ResourceExhausted",
+        Code::FailedPrecondition => "FailedPrecondition",
+        Code::Aborted => "Aborted",
+        Code::OutOfRange => "OutOfRange",
+        Code::Unimplemented => "Unimplemented",
+        Code::Internal => "Internal",
+        Code::Unavailable => "Unavailable",
+        Code::DataLoss => "DataLoss",
+        Code::Unauthenticated => "Unauthenticated",
     }
 }
 
@@ -177,7 +204,7 @@ mod tests {
         let mut svc = MetricsLayer::new(metrics.clone()).layer(never);
         let call = svc.call(request("/changedet.v1.ChangeDetection/Detect"));
         assert!(tokio::time::timeout(std::time::Duration::from_millis(10), call).await.is_err());
-        assert!(counted(&metrics, "Detect", "Cancelled"), "{}", metrics.render());
+        assert!(counted(&metrics, "Detect", "Canceled"), "{}", metrics.render());
     }
 
     #[tokio::test]

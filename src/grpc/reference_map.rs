@@ -33,6 +33,27 @@ fn stream_break(status: &Status, service: &Service) -> Error {
     }
 }
 
+/// The deadline a client set on its call (`grpc-timeout`: at most 8 digits and a unit, H M S m u or n), if
+/// any and well-formed; tonic enforces it too, so a batch must answer before it.
+fn client_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<std::time::Duration> {
+    let value = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let n: u64 = digits.parse().ok()?;
+    use std::time::Duration;
+    Some(match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
 fn optional(limit: u32) -> Option<u32> {
     (limit != 0).then_some(limit)
 }
@@ -71,12 +92,14 @@ impl ReferenceMap for ReferenceMapApi {
         request: Request<Streaming<pb::RegisterReferenceRequest>>,
     ) -> Reply<pb::RegisterReferencesResponse> {
         let caller = Caller::anonymous();
+        // The clock starts with the call, as the transport's does, and the client's deadline counts too.
+        let time = self.service.batch_time_limit(client_deadline(request.metadata()));
         let mut stream = request.into_inner();
         let Some(first) = stream.next().await.transpose()? else {
             return Err(Error::MalformedRequest("the stream holds no registration".into()).into());
         };
         let site = first.site_id.clone();
-        let mut batch = Batch::start(&self.service, &caller, &site)?;
+        let mut batch = Batch::start(&self.service, &caller, &site, time)?;
         let mut next = Some(first);
         let mut read = Ok(());
         while let Some(m) = next.take() {
@@ -173,5 +196,28 @@ impl ReferenceMap for ReferenceMapApi {
             rule: outcome.rule.as_str().to_owned(),
             sequence: outcome.sequence.into_iter().map(convert::paired).collect(),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::client_deadline;
+    use std::time::Duration;
+
+    #[test]
+    fn a_client_deadline_is_read_from_grpc_timeout() {
+        let with = |value: &str| {
+            let mut metadata = tonic::metadata::MetadataMap::new();
+            metadata.insert("grpc-timeout", value.parse().unwrap());
+            client_deadline(&metadata)
+        };
+        assert_eq!(with("10S"), Some(Duration::from_secs(10)));
+        assert_eq!(with("1500m"), Some(Duration::from_millis(1500)));
+        assert_eq!(with("2H"), Some(Duration::from_secs(7200)));
+        assert_eq!(with("99999999n"), Some(Duration::from_nanos(99_999_999)));
+        for malformed in ["S", "10", "10s", "123456789S", "-1S", "1.5S"] {
+            assert_eq!(with(malformed), None, "{malformed}");
+        }
+        assert_eq!(client_deadline(&tonic::metadata::MetadataMap::new()), None);
     }
 }

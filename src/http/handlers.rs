@@ -3,16 +3,16 @@
 
 use axum::Json;
 use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 use serde::Deserialize;
 use utoipa::IntoParams;
 
-use super::AppState;
 use super::detection_dto::{ChangeDto, DetectionDto};
 use super::dto::*;
 use super::error::{ApiJson, ApiMultipart, ApiQuery, ErrorBody};
 use super::multipart::{read_detection, read_items, read_single};
+use super::{AppState, caching};
 use crate::error::{Error, Result};
 use crate::service::{Batch, Caller, ChangeImage};
 
@@ -72,7 +72,7 @@ pub async fn register_batch(
 ) -> Result<Json<BatchDto>> {
     let caller = Caller::anonymous();
     let limits = app.service.limits().clone();
-    let batch = Batch::start(&app.service, &caller, &site_id)?;
+    let batch = Batch::start(&app.service, &caller, &site_id, app.service.batch_time_limit(None))?;
     let time = Some(batch.time_limit());
     let batch = tokio::sync::Mutex::new(batch);
     let shared = &batch;
@@ -155,9 +155,15 @@ pub async fn get_reference(
 pub async fn reference_image(
     State(app): State<AppState>,
     Path((site_id, reference_id)): Path<(String, String)>,
+    request: HeaderMap,
 ) -> Result<Response> {
-    let (reference, bytes) = app.service.reference_image(&Caller::anonymous(), &site_id, &reference_id).await?;
-    Ok(([(header::CONTENT_TYPE, reference.format.content_type())], bytes).into_response())
+    let caller = Caller::anonymous();
+    let etag = caching::etag(app.service.get_reference(&caller, &site_id, &reference_id).await?.id);
+    if let Some(not_modified) = caching::not_modified(&request, &etag) {
+        return Ok(not_modified);
+    }
+    let (reference, bytes) = app.service.reference_image(&caller, &site_id, &reference_id).await?;
+    Ok(caching::immutable(&etag, reference.format.content_type(), bytes))
 }
 
 /// The runs of a site.
@@ -228,6 +234,7 @@ pub async fn get_change(
 pub async fn change_image(
     State(app): State<AppState>,
     Path((site_id, change_id, image)): Path<(String, String, String)>,
+    request: HeaderMap,
 ) -> Result<Response> {
     let which = match image.as_str() {
         "mask.png" => ChangeImage::Mask,
@@ -240,6 +247,11 @@ pub async fn change_image(
             )));
         }
     };
-    let (bytes, content_type) = app.service.change_image(&Caller::anonymous(), &site_id, &change_id, which).await?;
-    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
+    let caller = Caller::anonymous();
+    let etag = caching::etag(format!("{}/{image}", app.service.get_change(&caller, &site_id, &change_id).await?.id));
+    if let Some(not_modified) = caching::not_modified(&request, &etag) {
+        return Ok(not_modified);
+    }
+    let (bytes, content_type) = app.service.change_image(&caller, &site_id, &change_id, which).await?;
+    Ok(caching::immutable(&etag, content_type, bytes))
 }

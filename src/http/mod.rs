@@ -1,6 +1,7 @@
 //! The HTTP adapter (axum): routes onto the service's use cases, body limits,
 //! metrics, the request time limit and the OpenAPI document.
 
+mod caching;
 mod detection_dto;
 mod dto;
 mod error;

@@ -52,16 +52,25 @@ fn input(metadata: RegisterMetadataDto, image: Bytes) -> RegisterInput {
 const MAX_METADATA_BYTES: usize = 64 * 1024;
 
 /// `read`, after reading and dropping what is left of the form when it is a
-/// refusal, stopping at the first fault of the body itself (past its limit,
-/// cut off, malformed).
+/// refusal (see [`drain`]).
 async fn discard_rest<T>(form: &mut Multipart, read: Result<T>) -> Result<T> {
     if read.is_err() {
-        while let Ok(Some(mut field)) = form.next_field().await {
-            while let Ok(Some(_)) = field.chunk().await {}
-        }
+        drain(form).await;
     }
     read
 }
+
+/// Reads and drops what is left of a form, stopping at the first fault of the body itself (past its limit,
+/// cut off, malformed): a client still uploading then reads the answer instead of a reset connection.
+async fn drain(form: &mut Multipart) {
+    while let Ok(Some(mut field)) = form.next_field().await {
+        while let Ok(Some(_)) = field.chunk().await {}
+    }
+}
+
+/// How long the rest of a batch form is still read, after the answer, once the batch's time limit has
+/// passed (the body limit bounds it too).
+const DRAIN_AFTER_TIME_LIMIT: std::time::Duration = std::time::Duration::from_secs(30);
 
 /// Reads the items of a registration form, calling `each` as every
 /// (metadata, image) pair completes. A structural fault (unknown part, an
@@ -69,8 +78,8 @@ async fn discard_rest<T>(form: &mut Multipart, read: Result<T>) -> Result<T> {
 /// metadata JSON is handed to `each` as that item's error.
 ///
 /// `each` answers whether to read on. With a `time` limit (a batch), reading stops with its error once
-/// `each` says no or the next part does not arrive in time; what is left of the form is then not read
-/// (there is no time left to read it).
+/// `each` says no or the next part does not arrive in time; what is left of the form is then read behind
+/// the answer, for at most [`DRAIN_AFTER_TIME_LIMIT`].
 pub async fn read_items<F, Fut>(
     mut form: Multipart,
     image_limit: usize,
@@ -83,15 +92,21 @@ where
     Fut: std::future::Future<Output = bool>,
 {
     let read = read_items_from(&mut form, image_limit, body_limit, time, each).await;
-    if time.is_some_and(|t| t.passed()) { read } else { discard_rest(&mut form, read).await }
-}
-
-/// `read`, or the time limit's error if it passes first.
-async fn within<T>(time: Option<TimeLimit>, read: impl Future<Output = Result<T>>) -> Result<T> {
-    match time {
-        Some(time) => time.within(read).await,
-        None => read.await,
+    let Some(time) = time else { return discard_rest(&mut form, read).await };
+    if read.is_err() {
+        // Within the batch's time if it has some left: the answer must come before the transport's limit.
+        let drained = time.within(async {
+            drain(&mut form).await;
+            Ok(())
+        });
+        let _ = drained.await;
     }
+    if time.passed() {
+        // Out of time with the body still arriving: answer now, and read the rest behind the answer, so
+        // that the connection is not reset under the client (which would lose the answer).
+        tokio::spawn(async move { tokio::time::timeout(DRAIN_AFTER_TIME_LIMIT, drain(&mut form)).await });
+    }
+    read
 }
 
 async fn read_items_from<F, Fut>(
@@ -108,7 +123,8 @@ where
     let mut pending: Option<Result<RegisterMetadataDto>> = None;
     let mut items = 0;
     while let Some(field) =
-        within(time, async { form.next_field().await.map_err(|e| multipart_error(e, body_limit)) }).await?
+        TimeLimit::maybe(time.as_ref(), async { form.next_field().await.map_err(|e| multipart_error(e, body_limit)) })
+            .await?
     {
         let name = field.name().unwrap_or_default().to_owned();
         match name.as_str() {
@@ -118,14 +134,16 @@ where
                         "part `metadata` follows another `metadata` without an `image` between".into(),
                     ));
                 }
-                let bytes = within(time, read_part(field, "metadata", MAX_METADATA_BYTES, body_limit)).await??;
+                let bytes =
+                    TimeLimit::maybe(time.as_ref(), read_part(field, "metadata", MAX_METADATA_BYTES, body_limit))
+                        .await??;
                 pending = Some(parse_metadata(&bytes));
             }
             "image" => {
                 let metadata = pending
                     .take()
                     .ok_or_else(|| Error::MalformedRequest("missing part `metadata` before part `image`".into()))?;
-                let image = within(time, read_part(field, "image", image_limit, body_limit)).await?;
+                let image = TimeLimit::maybe(time.as_ref(), read_part(field, "image", image_limit, body_limit)).await?;
                 let item = match (metadata, image) {
                     (Ok(metadata), Ok(image)) => Ok(input(metadata, image)),
                     (Err(e), _) | (_, Err(e)) => Err(e),

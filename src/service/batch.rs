@@ -39,6 +39,20 @@ impl TimeLimit {
         Self { deadline: Instant::now() + limit, limit }
     }
 
+    /// The part of a request's time `limit` a batch may use: all but a tenth of it (at most a second), in
+    /// which to answer with what it stored before the transport's limit cuts the request off.
+    pub fn leaving_time_to_answer(limit: Duration) -> Duration {
+        limit - (limit / 10).min(Duration::from_secs(1))
+    }
+
+    /// `work` within `limit` when there is one.
+    pub async fn maybe<T>(limit: Option<&TimeLimit>, work: impl Future<Output = Result<T>>) -> Result<T> {
+        match limit {
+            Some(limit) => limit.within(work).await,
+            None => work.await,
+        }
+    }
+
     /// Whether the deadline has passed.
     pub fn passed(&self) -> bool {
         Instant::now() >= self.deadline
@@ -52,8 +66,12 @@ impl TimeLimit {
         ))
     }
 
-    /// `work`'s result, or [`TimeLimit::error`] if the deadline comes first (`work` is then dropped).
+    /// `work`'s result, or [`TimeLimit::error`] if the deadline comes first (`work` is then dropped); past
+    /// the deadline, `work` is not started at all (a timer polls its future once before it looks at the clock).
     pub async fn within<T>(&self, work: impl Future<Output = Result<T>>) -> Result<T> {
+        if self.passed() {
+            return Err(self.error());
+        }
         tokio::time::timeout_at(self.deadline, work).await.unwrap_or_else(|_| Err(self.error()))
     }
 }
@@ -77,10 +95,10 @@ pub struct Batch<'a> {
 }
 
 impl<'a> Batch<'a> {
-    /// Starts a batch; fails at once if the site does not exist.
-    pub fn start(service: &'a Service, caller: &'a Caller, site: &str) -> Result<Self> {
+    /// Starts a batch that must end within `time` (see [`Service::batch_time_limit`]); fails at once if the
+    /// site does not exist.
+    pub fn start(service: &'a Service, caller: &'a Caller, site: &str, time: TimeLimit) -> Result<Self> {
         service.inner.indexes.get(&SiteId::parse(site)?)?;
-        let time = TimeLimit::starting_now(service.inner.batch_time_limit);
         Ok(Self { service, caller, site: site.to_owned(), outcomes: Vec::new(), time })
     }
 
@@ -102,7 +120,9 @@ impl<'a> Batch<'a> {
     pub async fn add(&mut self, item: Result<RegisterInput>) -> bool {
         let position = u32::try_from(self.outcomes.len()).unwrap_or(u32::MAX);
         let limit = self.service.limits().max_batch_items;
-        let result = if self.outcomes.len() >= limit {
+        let result = if self.time.passed() {
+            Err(self.time.error())
+        } else if self.outcomes.len() >= limit {
             Err(Error::TooManyItems { limit })
         } else {
             match item {
@@ -114,6 +134,16 @@ impl<'a> Batch<'a> {
         };
         self.outcomes.push(ItemOutcome { position, result });
         !self.time.passed()
+    }
+}
+
+impl Service {
+    /// The time limit of a batch whose request arrived now: the server's (`server.request_timeout_s` less
+    /// the time to answer), or the client's own deadline less its time to answer when that is sooner.
+    pub fn batch_time_limit(&self, client_deadline: Option<Duration>) -> TimeLimit {
+        let server = self.inner.batch_time_limit;
+        let client = client_deadline.map(TimeLimit::leaving_time_to_answer);
+        TimeLimit::starting_now(client.map_or(server, |c| c.min(server)))
     }
 }
 

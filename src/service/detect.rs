@@ -38,7 +38,7 @@ pub struct DetectOptions {
     pub uncertainty: Option<bool>,
     /// Attention polarity, `inliers`, `unexplained` or `none`; default: the one the model was trained with.
     /// A name, checked with the other options (an unknown one is `invalid_argument` on both protocols).
-    #[schema(example = "unexplained")]
+    #[schema(value_type = Option<Polarity>, example = "unexplained")]
     pub polarity: Option<String>,
     /// Threshold on the change confidence, in (0, 1); default: the model's for the scoring in use.
     pub threshold: Option<f32>,

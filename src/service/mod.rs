@@ -163,10 +163,7 @@ impl Service {
         limit: Option<&TimeLimit>,
         work: impl FnOnce() -> Result<T> + Send + 'static,
     ) -> Result<T> {
-        let _permit = match limit {
-            Some(limit) => limit.within(self.inner.cpu.admit()).await?,
-            None => self.inner.cpu.admit().await?,
-        };
+        let _permit = TimeLimit::maybe(limit, self.inner.cpu.admit()).await?;
         tokio::task::spawn_blocking(work).await.map_err(Error::internal)?
     }
 

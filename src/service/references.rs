@@ -125,20 +125,26 @@ impl Service {
             blob_key,
             descriptor_key,
         };
-        let gate = index.writer.lock();
-        let _gate = match limit {
-            Some(limit) => limit.within(async { Ok(gate.await) }).await?,
-            None => gate.await,
-        };
-        self.inner.storage.db.insert_reference(&reference).await?;
-        index.map.write().expect("site index lock poisoned").insert(
-            reference.id,
-            &reference.run,
-            reference.index,
-            &reference.pose,
-        );
-        tracing::debug!(caller = %caller.identity, site = %reference.site, run = %reference.run, index = reference.index, "reference registered");
-        Ok(reference)
+        // The row and the in-memory index change together in a task of their own: a request dropped in
+        // between (its time limit, its client gone) would otherwise leave a stored row that pairing does not
+        // see until the next start.
+        let service = self.clone();
+        let limit = limit.copied();
+        let identity = caller.identity.clone();
+        tokio::spawn(async move {
+            let _gate = TimeLimit::maybe(limit.as_ref(), async { Ok(index.writer.lock().await) }).await?;
+            service.inner.storage.db.insert_reference(&reference).await?;
+            index.map.write().expect("site index lock poisoned").insert(
+                reference.id,
+                &reference.run,
+                reference.index,
+                &reference.pose,
+            );
+            tracing::debug!(caller = %identity, site = %reference.site, run = %reference.run, index = reference.index, "reference registered");
+            Ok(reference)
+        })
+        .await
+        .map_err(Error::internal)?
     }
 
     /// A page of a site's references, optionally of one run, in (run, index) order.

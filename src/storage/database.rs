@@ -119,18 +119,23 @@ pub fn is_unavailable(e: &sqlx::Error) -> bool {
     }
 }
 
-/// PostgreSQL SQLSTATEs of a server that cannot serve now: class 08 (connection exception), 53 (insufficient
-/// resources: disk full, out of memory, too many connections), 57P01–57P05 (shutting down, crashed, not yet
-/// accepting connections, …) and 55000, with which a database that refuses connections
-/// (`ALLOW_CONNECTIONS false`) answers the login.
+/// PostgreSQL SQLSTATEs of a server that cannot serve now or of work worth retrying: class 08 (connection
+/// exception), 53 (insufficient resources: disk full, out of memory, too many connections), 57P01–57P05
+/// (shutting down, crashed, not yet accepting connections, …), 57014 (a statement cancelled or timed out),
+/// 40001 and 40P01 (serialisation failure, deadlock), 25006 (a write reached a read-only standby, as after
+/// a failover), and 55000, with which a database that refuses connections (`ALLOW_CONNECTIONS false`)
+/// answers the login (the service's own statements use nothing else that raises it: no sequences).
 fn postgres_unavailable(sqlstate: &str) -> bool {
-    sqlstate.starts_with("08") || sqlstate.starts_with("53") || sqlstate.starts_with("57P") || sqlstate == "55000"
+    sqlstate.starts_with("08")
+        || sqlstate.starts_with("53")
+        || sqlstate.starts_with("57P")
+        || matches!(sqlstate, "57014" | "40001" | "40P01" | "25006" | "55000")
 }
 
-/// SQLite extended result codes whose primary code (the low byte) is BUSY (5), LOCKED (6), IOERR (10),
-/// FULL (13) or CANTOPEN (14).
+/// SQLite extended result codes whose primary code (the low byte) is BUSY (5), LOCKED (6), READONLY (8: the
+/// file or its directory not writable), IOERR (10), FULL (13) or CANTOPEN (14).
 fn sqlite_unavailable(code: &str) -> bool {
-    code.parse::<u32>().is_ok_and(|c| matches!(c & 0xff, 5 | 6 | 10 | 13 | 14))
+    code.parse::<u32>().is_ok_and(|c| matches!(c & 0xff, 5 | 6 | 8 | 10 | 13 | 14))
 }
 
 /// Whether an error is a violation of a unique constraint.
@@ -144,13 +149,15 @@ mod tests {
 
     #[test]
     fn codes_of_a_database_that_cannot_serve_now_are_told_from_faults() {
-        for sqlstate in ["08006", "08001", "53300", "53100", "57P01", "57P03", "55000"] {
+        for sqlstate in
+            ["08006", "08001", "53300", "53100", "57P01", "57P03", "57014", "40001", "40P01", "25006", "55000"]
+        {
             assert!(postgres_unavailable(sqlstate), "{sqlstate}");
         }
-        for sqlstate in ["23505", "42P01", "22P02", "40001", "22021"] {
+        for sqlstate in ["23505", "42P01", "22P02", "22021", "23503"] {
             assert!(!postgres_unavailable(sqlstate), "{sqlstate}");
         }
-        for code in ["5", "517", "6", "10", "266", "13", "14"] {
+        for code in ["5", "517", "6", "8", "10", "266", "13", "14"] {
             assert!(sqlite_unavailable(code), "{code}");
         }
         for code in ["1", "19", "2067", "787", "11"] {
