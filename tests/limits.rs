@@ -1,5 +1,5 @@
-//! The request time limit on both protocols: a client that stalls is cut off
-//! with 503 / CANCELLED instead of holding a worker forever.
+//! The request time limit on both protocols: a client that stalls does not hold a worker forever. A
+//! single upload is cut off with 503; a batch stream answers what it stored before the limit.
 
 mod common;
 
@@ -64,9 +64,10 @@ async fn stalled_requests_hit_the_time_limit(backend: Backend) {
             }
         }
     });
-    let status = server.grpc().await.register_references(stream).await.unwrap_err();
-    assert!(matches!(status.code(), tonic::Code::Cancelled | tonic::Code::DeadlineExceeded), "{status:?}");
-    // Items processed before the cut stay stored.
+    // A batch answers before the limit cuts it off (tests/errors.rs has the details): the item before the
+    // stall is stored and answered, the stall is the break.
+    let answer = server.grpc().await.register_references(stream).await.expect("answered in time").into_inner();
+    assert_eq!((answer.registered, answer.aborted.map(|a| a.code)), (1, Some("unavailable".into())));
     let (_, site) = server.get_json("/v1/sites/lab").await;
     assert_eq!(site["reference_count"], 1);
 }
