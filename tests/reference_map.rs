@@ -460,4 +460,135 @@ on_both_backends!(
     batch_items_beyond_the_limit_are_refused_not_stored,
     operations_endpoints_answer,
     site_names_are_limited_in_length_and_free_of_control_characters,
+    changes_are_listed_newest_first_filtered_and_paged,
 );
+
+/// A stored detection as the detection path writes it (its blobs are not needed to list it).
+fn stored_detection(site: &str, minute: u32, confidence: f64, x: f64) -> changedet::domain::Detection {
+    use changedet::domain::{Detection, PairedFrame, Pose, RunId, SiteId, StageSwitches};
+    let at = chrono::DateTime::parse_from_rfc3339(&format!("2026-12-02T09:{minute:02}:00Z")).unwrap().to_utc();
+    Detection {
+        id: uuid::Uuid::new_v4(),
+        site: SiteId::parse(site).unwrap(),
+        pose: Pose::new(x, 0.0, 0.0).unwrap(),
+        captured_at: at,
+        created_at: at,
+        width: 64,
+        height: 48,
+        reference: PairedFrame {
+            id: uuid::Uuid::new_v4(),
+            run: RunId::parse("a").unwrap(),
+            index: 0,
+            distance_m: 0.1,
+            yaw_difference_deg: 0.0,
+        },
+        sequence: vec![],
+        stages: StageSwitches { warp: true, attention: true, uncertainty: false },
+        polarity: changedet::vision::attention::Polarity::Unexplained,
+        threshold: 0.5,
+        regions: vec![],
+        changed_pixels: 0,
+        frame_confidence: confidence,
+        timings: vec![],
+        models: vec![],
+        live_key: "images/00/live".into(),
+        mask_key: "images/00/mask".into(),
+        probability_key: "images/00/probability".into(),
+    }
+}
+
+async fn changes_are_listed_newest_first_filtered_and_paged(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    server.create_site("other").await;
+    // Minutes 0..12, two detections sharing each even minute's time (ties are ordered by id).
+    let mut stored = Vec::new();
+    for minute in 0..12u32 {
+        let copies = if minute % 2 == 0 { 2 } else { 1 };
+        for _ in 0..copies {
+            let d = stored_detection("lab", minute, f64::from(minute) / 12.0, f64::from(minute));
+            server.service.storage().db.insert_detection(&d).await.unwrap();
+            stored.push(d);
+        }
+    }
+    server.service.storage().db.insert_detection(&stored_detection("other", 5, 0.9, 5.0)).await.unwrap();
+    let mut newest_first = stored.clone();
+    newest_first.sort_by_key(|d| std::cmp::Reverse((d.captured_at, d.id.to_string())));
+    let expected: Vec<String> = newest_first.iter().map(|d| d.id.to_string()).collect();
+
+    // Every page of 5 over HTTP, then over gRPC: each change once, newest first.
+    let ids = |page: &serde_json::Value| -> Vec<String> {
+        page["changes"].as_array().unwrap().iter().map(|c| c["id"].as_str().unwrap().to_owned()).collect()
+    };
+    let (mut walked, mut token) = (Vec::new(), String::new());
+    loop {
+        let (status, page) = server.get_json(&format!("/v1/sites/lab/changes?limit=5&page_token={token}")).await;
+        assert_eq!(status, 200, "{page}");
+        walked.extend(ids(&page));
+        match page["next_page_token"].as_str() {
+            Some(next) => token = next.to_owned(),
+            None => break,
+        }
+    }
+    assert_eq!(walked, expected);
+    let mut grpc = changedet::grpc::pb::change_detection_client::ChangeDetectionClient::connect(format!(
+        "http://{}",
+        server.grpc_addr
+    ))
+    .await
+    .unwrap();
+    let (mut walked, mut token) = (Vec::new(), String::new());
+    loop {
+        let request =
+            pb::ListChangesRequest { site_id: "lab".into(), page_token: token, limit: 7, ..Default::default() };
+        let page = grpc.list_changes(request).await.unwrap().into_inner();
+        walked.extend(page.changes.iter().map(|c| c.id.clone()));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(walked, expected);
+
+    // Filters: capture time (since inclusive, until exclusive), confidence, where the robot was.
+    for (query, expected) in [
+        ("since=2026-12-02T09:04:00Z&until=2026-12-02T09:08:00Z", 2 + 1 + 2 + 1),
+        ("min_confidence=0.75", 1 + 2 + 1),
+        ("x_min=2&x_max=3.5", 2 + 1),
+        ("since=2026-12-02T10:04:00%2B01:00&x_max=6", 2 + 1 + 2),
+    ] {
+        let (status, page) = server.get_json(&format!("/v1/sites/lab/changes?limit=1000&{query}")).await;
+        assert_eq!(status, 200, "{query}: {page}");
+        assert_eq!(page["changes"].as_array().unwrap().len(), expected, "{query}: {page}");
+    }
+    let request = pb::ListChangesRequest { site_id: "lab".into(), min_confidence: Some(0.75), ..Default::default() };
+    assert_eq!(grpc.list_changes(request).await.unwrap().into_inner().changes.len(), 4);
+
+    // Bad filters name their field on both protocols; an unknown site is 404 / NOT_FOUND.
+    for (query, field) in [
+        ("since=yesterday", "since"),
+        ("since=2026-12-02T09:08:00Z&until=2026-12-02T09:04:00Z", "until"),
+        ("min_confidence=1.5", "min_confidence"),
+        ("x_min=5&x_max=1", "x_max"),
+        ("y_min=1e9", "y_min"),
+        ("limit=1001", "limit"),
+        ("page_token=nope", "page_token"),
+    ] {
+        let (status, body) = server.get_json(&format!("/v1/sites/lab/changes?{query}")).await;
+        assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{query}: {body}");
+        assert!(
+            body["error"]["message"].as_str().unwrap().starts_with(&format!("invalid {field}:")),
+            "{query}: {body}"
+        );
+    }
+    let refused = grpc
+        .list_changes(pb::ListChangesRequest { site_id: "lab".into(), since: "yesterday".into(), ..Default::default() })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+    let (status, _) = server.get_json("/v1/sites/nowhere/changes").await;
+    assert_eq!(status, 404);
+    let (status, body) = server.get_json("/v1/sites/lab/changes?colour=red").await;
+    assert_eq!(status, 400, "{body}");
+}

@@ -17,7 +17,7 @@ use super::{convert, pb};
 use crate::domain::Detection;
 use crate::domain::Invalid;
 use crate::error::Error;
-use crate::service::{Caller, ChangeImage, DetectInput, DetectOptions, DetectionOutcome, Service};
+use crate::service::{Caller, ChangeFilter, ChangeImage, DetectInput, DetectOptions, DetectionOutcome, Service};
 
 /// The gRPC face of detection.
 pub struct ChangeDetectionApi {
@@ -161,6 +161,26 @@ impl ChangeDetection for ChangeDetectionApi {
             }
         });
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn list_changes(&self, request: Request<pb::ListChangesRequest>) -> Reply<pb::ListChangesResponse> {
+        let m = request.into_inner();
+        let filter = ChangeFilter {
+            since: Some(m.since),
+            until: Some(m.until),
+            min_confidence: m.min_confidence,
+            x_min: m.x_min,
+            x_max: m.x_max,
+            y_min: m.y_min,
+            y_max: m.y_max,
+            page_token: Some(m.page_token),
+            limit: Some(m.limit),
+        };
+        let (changes, next) = self.service.list_changes(&Caller::anonymous(), &m.site_id, &filter).await?;
+        Ok(Response::new(pb::ListChangesResponse {
+            changes: changes.into_iter().map(change).collect(),
+            next_page_token: next.unwrap_or_default(),
+        }))
     }
 
     async fn get_change(&self, request: Request<pb::GetChangeRequest>) -> Reply<pb::Change> {

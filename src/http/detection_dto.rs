@@ -87,6 +87,16 @@ impl From<Detection> for ChangeDto {
     }
 }
 
+/// A page of stored changes, newest capture first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ChangesDto {
+    /// The changes.
+    pub changes: Vec<ChangeDto>,
+    /// Pass as `page_token` for the next page; absent on the last.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next_page_token: Option<String>,
+}
+
 /// Answer of `POST /v1/sites/{site_id}/detect`.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct DetectionDto {

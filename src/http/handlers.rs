@@ -8,13 +8,13 @@ use axum::response::Response;
 use serde::Deserialize;
 use utoipa::IntoParams;
 
-use super::detection_dto::{ChangeDto, DetectionDto};
+use super::detection_dto::{ChangeDto, ChangesDto, DetectionDto};
 use super::dto::*;
 use super::error::{ApiJson, ApiMultipart, ApiQuery, ErrorBody};
 use super::multipart::{read_detection, read_items, read_single};
 use super::{AppState, caching};
 use crate::error::{Error, Result};
-use crate::service::{Batch, Caller, ChangeImage};
+use crate::service::{Batch, Caller, ChangeFilter, ChangeImage};
 
 /// Create a site.
 #[utoipa::path(post, path = "/v1/sites", request_body = CreateSiteDto, tag = "sites",
@@ -224,6 +224,19 @@ pub async fn get_change(
     Path((site_id, change_id)): Path<(String, String)>,
 ) -> Result<Json<ChangeDto>> {
     Ok(Json(app.service.get_change(&Caller::anonymous(), &site_id, &change_id).await?.into()))
+}
+
+/// Stored changes of a site, newest capture first, filtered by capture time (`since` inclusive, `until`
+/// exclusive, RFC 3339), frame confidence and where the robot was (a map rectangle).
+#[utoipa::path(get, path = "/v1/sites/{site_id}/changes", tag = "changes", params(ChangeFilter),
+    responses((status = 200, body = ChangesDto), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn list_changes(
+    State(app): State<AppState>,
+    Path(site_id): Path<String>,
+    ApiQuery(filter): ApiQuery<ChangeFilter>,
+) -> Result<Json<ChangesDto>> {
+    let (changes, next) = app.service.list_changes(&Caller::anonymous(), &site_id, &filter).await?;
+    Ok(Json(ChangesDto { changes: changes.into_iter().map(Into::into).collect(), next_page_token: next }))
 }
 
 /// An image of a stored change: `mask.png`, `probability.png`, `overlay.png` or `live` (as sent).

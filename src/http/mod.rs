@@ -65,6 +65,7 @@ pub struct AppState {
         handlers::delete_run,
         handlers::pair,
         handlers::detect,
+        handlers::list_changes,
         handlers::get_change,
         handlers::change_image,
         ops::healthz,
@@ -95,6 +96,7 @@ pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration
         .route("/v1/sites/{site_id}/runs", get(handlers::list_runs))
         .route("/v1/sites/{site_id}/runs/{run_id}", delete(handlers::delete_run))
         .route("/v1/sites/{site_id}/pair", post(handlers::pair))
+        .route("/v1/sites/{site_id}/changes", get(handlers::list_changes))
         .route("/v1/sites/{site_id}/changes/{change_id}", get(handlers::get_change))
         .route("/v1/sites/{site_id}/changes/{change_id}/{image}", get(handlers::change_image))
         .layer(DefaultBodyLimit::max(JSON_BODY_LIMIT));

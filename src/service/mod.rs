@@ -21,7 +21,7 @@ use std::sync::Arc;
 
 pub use admission::Admission;
 pub use batch::{Batch, BatchOutcome, ItemOutcome, TimeLimit};
-pub use changes::ChangeImage;
+pub use changes::{ChangeFilter, ChangeImage};
 pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
 pub use image_check::{CheckedImage, decode_image};
 pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};

@@ -52,7 +52,7 @@ pub(super) fn parse_pose(pose: Option<(f64, f64, f64)>) -> Result<Pose> {
     Ok(Pose::new(x, y, yaw)?)
 }
 
-fn page_size(limit: Option<u32>) -> Result<usize> {
+pub(super) fn page_size(limit: Option<u32>) -> Result<usize> {
     match limit {
         None | Some(0) => Ok(DEFAULT_PAGE as usize),
         Some(n) if n <= MAX_PAGE => Ok(n as usize),

@@ -16,6 +16,7 @@ use std::time::Duration;
 
 pub use blobs::BlobStore;
 pub use database::Database;
+pub use detections::{DetectionPage, DetectionQuery};
 pub use references::ReferencePage;
 
 use crate::config::StorageConfig;

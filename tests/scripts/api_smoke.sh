@@ -105,6 +105,10 @@ check "grpcurl detection answers with a mask" grep -q '"maskPng"' <<<"$gdetect"
 gfar=$("$grpcurl" -plaintext -d "{\"site_id\":\"smoke\",\"pose\":{\"x\":50,\"y\":0,\"yaw\":0},\"captured_at\":\"2026-12-01T11:00:01Z\",\"image\":\"$(base64 -w0 "$work/f3.png")\"}" \
   "$grpc" changedet.v1.ChangeDetection/Detect 2>&1 || true)
 check "grpcurl detection far from every reference is FailedPrecondition" grep -q 'FailedPrecondition' <<<"$gfar"
+listed=$(curl -s "http://$http/v1/sites/smoke/changes")
+check "curl lists both changes, the later capture first" test "$(json '[len(d["changes"]), d["changes"][1]["id"]]' <<<"$listed")" = "[2, '$change_id']"
+glisted=$("$grpcurl" -plaintext -d '{"site_id":"smoke","limit":1,"until":"2026-12-01T11:00:01Z"}' "$grpc" changedet.v1.ChangeDetection/ListChanges)
+check "grpcurl lists the change captured before 11:00:01" grep -q "\"id\": \"$change_id\"" <<<"$glisted"
 
 # Without ONNX Runtime the server refuses to start and says how to get it.
 missing=$(env -u ORT_DYLIB_PATH CHANGEDET__INFERENCE__ORT_DYLIB_PATH="$work/nowhere.so" CHANGEDET__SERVER__HTTP_ADDR=127.0.0.1:0 \
