@@ -93,7 +93,7 @@ impl Application {
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
-        let database_ok = self.service.storage().db.ping().await.is_ok();
+        let database_ok = database_answers(&self.service).await;
         crate::grpc::set_serving(&health, database_ok, self.service.models_loaded()).await;
         let health = tokio::spawn(report_health(self.service.clone(), health, database_ok, stop_rx.clone()));
         let grpc = tonic::transport::Server::builder()
@@ -141,6 +141,11 @@ const HEALTH_PROBE_INTERVAL: Duration = Duration::from_secs(2);
 /// 10 s acquire timeout); a pool busy for this long is as good as unavailable to new work.
 const HEALTH_PROBE_TIMEOUT: Duration = Duration::from_secs(3);
 
+/// Whether the database answers a ping within [`HEALTH_PROBE_TIMEOUT`].
+async fn database_answers(service: &Service) -> bool {
+    tokio::time::timeout(HEALTH_PROBE_TIMEOUT, service.storage().db.ping()).await.is_ok_and(|r| r.is_ok())
+}
+
 /// Keeps gRPC health in step with readiness: the database is pinged every [`HEALTH_PROBE_INTERVAL`] and the
 /// services' statuses are set whenever the answer changes from `reported`, so a load balancer that
 /// watches gRPC health stops sending work while `/readyz` says 503.
@@ -157,8 +162,7 @@ async fn report_health(
             _ = tick.tick() => {}
             _ = stop.wait_for(|s| *s) => return,
         }
-        let database_ok =
-            tokio::time::timeout(HEALTH_PROBE_TIMEOUT, service.storage().db.ping()).await.is_ok_and(|r| r.is_ok());
+        let database_ok = database_answers(&service).await;
         if database_ok != reported {
             tracing::warn!(database_ok, "gRPC health follows the database");
             crate::grpc::set_serving(&reporter, database_ok, service.models_loaded()).await;

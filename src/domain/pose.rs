@@ -54,11 +54,13 @@ impl Pose {
 /// Maps any finite angle to (−π, π]. An angle already there is returned as it is (the wrap-around
 /// arithmetic would change its last bits), and −0 becomes 0, so that both databases store the same value.
 pub fn normalize_yaw(yaw: f64) -> f64 {
-    if yaw > -PI && yaw <= PI {
-        return yaw + 0.0;
-    }
-    let wrapped = yaw.rem_euclid(TAU);
-    (if wrapped > PI { wrapped - TAU } else { wrapped }) + 0.0
+    let normalized = if yaw > -PI && yaw <= PI {
+        yaw
+    } else {
+        let wrapped = yaw.rem_euclid(TAU);
+        if wrapped > PI { wrapped - TAU } else { wrapped }
+    };
+    normalized + 0.0
 }
 
 /// Absolute difference of two angles across the wrap-around, in [0, π].

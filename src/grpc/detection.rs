@@ -204,8 +204,8 @@ impl ChangeDetection for ChangeDetectionApi {
                 .into());
             }
         };
-        let (data, content_type) =
-            self.service.change_image(&Caller::anonymous(), &m.site_id, &m.change_id, which).await?;
+        let detection = self.service.get_change(&Caller::anonymous(), &m.site_id, &m.change_id).await?;
+        let (data, content_type) = self.service.change_image(&detection, which).await?;
         Ok(Response::new(pb::ChangeImage { content_type: content_type.to_owned(), data: data.to_vec() }))
     }
 }

@@ -167,8 +167,8 @@ impl ReferenceMap for ReferenceMapApi {
 
     async fn get_reference_image(&self, request: Request<pb::GetReferenceImageRequest>) -> Reply<pb::ReferenceImage> {
         let m = request.into_inner();
-        let (reference, bytes) =
-            self.service.reference_image(&Caller::anonymous(), &m.site_id, &m.reference_id).await?;
+        let reference = self.service.get_reference(&Caller::anonymous(), &m.site_id, &m.reference_id).await?;
+        let bytes = self.service.reference_image(&reference).await?;
         Ok(Response::new(pb::ReferenceImage {
             content_type: reference.format.content_type().to_owned(),
             reference: Some(convert::reference(reference)),

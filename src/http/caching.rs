@@ -12,6 +12,8 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
 
+use crate::error::Result;
+
 /// The `Cache-Control` of a stored image.
 const IMMUTABLE: &str = "private, max-age=31536000, immutable";
 
@@ -20,8 +22,14 @@ pub fn etag(identity: impl std::fmt::Display) -> String {
     format!("\"{identity}\"")
 }
 
-/// A 304 when `request`'s `If-None-Match` names `etag` (or is `*`), `None` when the image must be sent.
-pub fn not_modified(request: &HeaderMap, etag: &str) -> Option<Response> {
+/// The answer for a stored image tagged `etag`, whose record is known to exist: 304 when `request`'s
+/// `If-None-Match` names the tag (or is `*`), without awaiting `image`; else the image `(bytes, content
+/// type)` that `image` loads, with its caching headers.
+pub async fn stored_image(
+    request: &HeaderMap,
+    etag: String,
+    image: impl Future<Output = Result<(Bytes, &'static str)>>,
+) -> Result<Response> {
     let named = request
         .get_all(header::IF_NONE_MATCH)
         .iter()
@@ -29,14 +37,13 @@ pub fn not_modified(request: &HeaderMap, etag: &str) -> Option<Response> {
         .flat_map(|v| v.split(','))
         .map(str::trim)
         .any(|tag| tag == "*" || tag.trim_start_matches("W/") == etag);
-    named.then(|| (StatusCode::NOT_MODIFIED, cache_headers(etag)).into_response())
-}
-
-/// The image with its content type and caching headers.
-pub fn immutable(etag: &str, content_type: &'static str, bytes: Bytes) -> Response {
-    let mut headers = cache_headers(etag);
+    if named {
+        return Ok((StatusCode::NOT_MODIFIED, cache_headers(&etag)).into_response());
+    }
+    let (bytes, content_type) = image.await?;
+    let mut headers = cache_headers(&etag);
     headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    (headers, bytes).into_response()
+    Ok((headers, bytes).into_response())
 }
 
 fn cache_headers(etag: &str) -> HeaderMap {

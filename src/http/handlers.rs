@@ -157,13 +157,9 @@ pub async fn reference_image(
     Path((site_id, reference_id)): Path<(String, String)>,
     request: HeaderMap,
 ) -> Result<Response> {
-    let caller = Caller::anonymous();
-    let etag = caching::etag(app.service.get_reference(&caller, &site_id, &reference_id).await?.id);
-    if let Some(not_modified) = caching::not_modified(&request, &etag) {
-        return Ok(not_modified);
-    }
-    let (reference, bytes) = app.service.reference_image(&caller, &site_id, &reference_id).await?;
-    Ok(caching::immutable(&etag, reference.format.content_type(), bytes))
+    let reference = app.service.get_reference(&Caller::anonymous(), &site_id, &reference_id).await?;
+    let image = async { Ok((app.service.reference_image(&reference).await?, reference.format.content_type())) };
+    caching::stored_image(&request, caching::etag(reference.id), image).await
 }
 
 /// The runs of a site.
@@ -260,11 +256,7 @@ pub async fn change_image(
             )));
         }
     };
-    let caller = Caller::anonymous();
-    let etag = caching::etag(format!("{}/{image}", app.service.get_change(&caller, &site_id, &change_id).await?.id));
-    if let Some(not_modified) = caching::not_modified(&request, &etag) {
-        return Ok(not_modified);
-    }
-    let (bytes, content_type) = app.service.change_image(&caller, &site_id, &change_id, which).await?;
-    Ok(caching::immutable(&etag, content_type, bytes))
+    let detection = app.service.get_change(&Caller::anonymous(), &site_id, &change_id).await?;
+    let etag = caching::etag(format!("{}/{image}", detection.id));
+    caching::stored_image(&request, etag, app.service.change_image(&detection, which)).await
 }

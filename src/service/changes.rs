@@ -4,7 +4,7 @@ use bytes::Bytes;
 use uuid::Uuid;
 
 use super::png::overlay_png;
-use super::references::{page_size, parse_time};
+use super::references::{foreign_page_token, page_size, parse_time};
 use super::{Caller, Service, decode_image};
 use crate::domain::{Detection, Invalid, MAX_COORDINATE_M, SiteId};
 use crate::error::{Error, Result};
@@ -87,7 +87,7 @@ fn encode_change_token((captured_us, id): (i64, Uuid)) -> String {
 }
 
 fn decode_change_token(token: &str) -> Result<(i64, Uuid)> {
-    let bad = || Error::from(Invalid::new("page_token", format!("{token:?} is not a token returned by this API")));
+    let bad = || foreign_page_token(token);
     let (time, id) = token.split_once('/').ok_or_else(bad)?;
     Ok((time.parse().map_err(|_| bad())?, Uuid::parse_str(id).map_err(|_| bad())?))
 }
@@ -124,15 +124,10 @@ impl Service {
         Ok((page.detections, page.next.map(encode_change_token)))
     }
 
-    /// One of a change's images and its content type: PNG, except the live frame, in its own encoding.
-    pub async fn change_image(
-        &self,
-        caller: &Caller,
-        site: &str,
-        id: &str,
-        which: ChangeImage,
-    ) -> Result<(Bytes, &'static str)> {
-        let bytes = self.change_image_bytes(caller, site, id, which).await?;
+    /// One of a change's images (the change read with [`Service::get_change`]) and its content type: PNG,
+    /// except the live frame, in its own encoding.
+    pub async fn change_image(&self, detection: &Detection, which: ChangeImage) -> Result<(Bytes, &'static str)> {
+        let bytes = self.change_image_bytes(detection, which).await?;
         let content_type = match image::guess_format(&bytes) {
             Ok(image::ImageFormat::Jpeg) => "image/jpeg",
             _ => "image/png",
@@ -140,17 +135,19 @@ impl Service {
         Ok((bytes, content_type))
     }
 
-    async fn change_image_bytes(&self, caller: &Caller, site: &str, id: &str, which: ChangeImage) -> Result<Bytes> {
-        let detection = self.get_change(caller, site, id).await?;
+    async fn change_image_bytes(&self, detection: &Detection, which: ChangeImage) -> Result<Bytes> {
         let blobs = &self.inner.storage.blobs;
-        let get = |key: String| async move { blobs.get(&key).await.map_err(Error::Internal) };
+        let get = |key: &String| {
+            let key = key.clone();
+            async move { blobs.get(&key).await.map_err(Error::Internal) }
+        };
         match which {
-            ChangeImage::Mask => get(detection.mask_key).await,
-            ChangeImage::Probability => get(detection.probability_key).await,
-            ChangeImage::Live => get(detection.live_key).await,
+            ChangeImage::Mask => get(&detection.mask_key).await,
+            ChangeImage::Probability => get(&detection.probability_key).await,
+            ChangeImage::Live => get(&detection.live_key).await,
             ChangeImage::Overlay => {
-                let live = get(detection.live_key).await?;
-                let mask = get(detection.mask_key).await?;
+                let live = get(&detection.live_key).await?;
+                let mask = get(&detection.mask_key).await?;
                 let limits = self.inner.limits.clone();
                 self.run_cpu(move || {
                     let (_, live) = decode_image(&live, &limits)?;

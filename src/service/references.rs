@@ -64,8 +64,13 @@ fn encode_page_token((run, index): &(RunId, u64)) -> String {
     format!("{run}/{index}")
 }
 
+/// The refusal of a `page_token` that no page of this API returned.
+pub(super) fn foreign_page_token(token: &str) -> Error {
+    Invalid::new("page_token", format!("{token:?} is not a token returned by this API")).into()
+}
+
 fn decode_page_token(token: &str) -> Result<(RunId, u64)> {
-    let bad = || Error::from(Invalid::new("page_token", format!("{token:?} is not a token returned by this API")));
+    let bad = || foreign_page_token(token);
     let (run, index) = token.split_once('/').ok_or_else(bad)?;
     Ok((RunId::parse(run).map_err(|_| bad())?, index.parse().map_err(|_| bad())?))
 }
@@ -210,11 +215,9 @@ impl Service {
             .ok_or_else(|| Error::NotFound(format!("reference {id} in site {site}")))
     }
 
-    /// One reference and its image bytes.
-    pub async fn reference_image(&self, caller: &Caller, site: &str, id: &str) -> Result<(Reference, Bytes)> {
-        let reference = self.get_reference(caller, site, id).await?;
-        let bytes = self.inner.storage.blobs.get(&reference.blob_key).await.map_err(Error::Internal)?;
-        Ok((reference, bytes))
+    /// The image bytes of a reference read with [`Service::get_reference`].
+    pub async fn reference_image(&self, reference: &Reference) -> Result<Bytes> {
+        self.inner.storage.blobs.get(&reference.blob_key).await.map_err(Error::Internal)
     }
 
     /// The runs of a site.
