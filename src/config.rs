@@ -104,6 +104,8 @@ pub struct LimitsConfig {
     pub max_batch_bytes: usize,
     /// Most frames in one gRPC detection stream.
     pub max_stream_frames: u64,
+    /// Most change watches (SSE and gRPC together) open at once.
+    pub max_watches: usize,
 }
 
 /// Most ORT sessions per model.
@@ -111,6 +113,9 @@ pub const MAX_SESSIONS_PER_MODEL: usize = 16;
 
 /// Most CPU workers (`server.cpu_workers`); each is a blocking thread doing a whole detection.
 pub const MAX_CPU_WORKERS: usize = 256;
+
+/// Most change watches (`limits.max_watches`); each is a task and a subscription, not a connection.
+pub const MAX_WATCHES: usize = 100_000;
 
 /// Most database connections of the pool.
 pub const MAX_DB_CONNECTIONS: u64 = 1000;
@@ -264,6 +269,7 @@ impl Config {
             ("limits.max_batch_items", limits.max_batch_items as u64),
             ("limits.max_batch_bytes", limits.max_batch_bytes as u64),
             ("limits.max_stream_frames", limits.max_stream_frames),
+            ("limits.max_watches", limits.max_watches as u64),
             ("storage.max_connections", u64::from(self.storage.max_connections)),
             ("storage.sweep_interval_s", self.storage.sweep_interval_s),
             ("server.request_timeout_s", self.server.request_timeout_s),
@@ -284,6 +290,7 @@ impl Config {
             ("storage.orphan_grace_s", self.storage.orphan_grace_s, YEAR_S),
             ("inference.intra_threads", self.inference.intra_threads as u64, MAX_CPU_WORKERS as u64),
             ("server.cpu_workers", self.server.cpu_workers as u64, MAX_CPU_WORKERS as u64),
+            ("limits.max_watches", limits.max_watches as u64, MAX_WATCHES as u64),
         ];
         if let Some((key, _, max)) = at_most.iter().find(|(_, v, max)| v > max) {
             return Err(key_error(*key, format!("must be at most {max}")));

@@ -76,6 +76,14 @@ pub enum Error {
         /// When to retry, seconds (also the `Retry-After` header / `retry-after` metadata).
         retry_after_s: u64,
     },
+    /// Every watch of the server's allowance is open.
+    #[error("all {limit} change watches of this server are open (limits.max_watches); retry in {retry_after_s} s")]
+    TooManyWatches {
+        /// The configured limit.
+        limit: usize,
+        /// When to retry, seconds.
+        retry_after_s: u64,
+    },
     /// A bug or an infrastructure failure; the cause is logged, not returned.
     #[error("internal error")]
     Internal(#[source] anyhow::Error),
@@ -107,6 +115,7 @@ impl Error {
             Self::NoReference(_) => "no_reference",
             Self::Unavailable(_) => "unavailable",
             Self::Overloaded { .. } => "overloaded",
+            Self::TooManyWatches { .. } => "too_many_watches",
             Self::Internal(_) => "internal",
         }
     }
@@ -125,7 +134,7 @@ impl Error {
             Self::MethodNotAllowed(_) => S::METHOD_NOT_ALLOWED,
             Self::AlreadyExists(_) => S::CONFLICT,
             Self::NoReference(_) => S::UNPROCESSABLE_ENTITY,
-            Self::Unavailable(_) | Self::Overloaded { .. } => S::SERVICE_UNAVAILABLE,
+            Self::Unavailable(_) | Self::Overloaded { .. } | Self::TooManyWatches { .. } => S::SERVICE_UNAVAILABLE,
             Self::Internal(_) => S::INTERNAL_SERVER_ERROR,
         }
     }
@@ -140,7 +149,10 @@ impl Error {
             | Self::UnsupportedImageFormat(_)
             | Self::UnsupportedMediaType(_)
             | Self::ImageTooLarge { .. } => C::InvalidArgument,
-            Self::PayloadTooLarge { .. } | Self::TooManyItems { .. } | Self::Overloaded { .. } => C::ResourceExhausted,
+            Self::PayloadTooLarge { .. }
+            | Self::TooManyItems { .. }
+            | Self::Overloaded { .. }
+            | Self::TooManyWatches { .. } => C::ResourceExhausted,
             Self::NotFound(_) => C::NotFound,
             Self::MethodNotAllowed(_) => C::Unimplemented,
             Self::AlreadyExists(_) => C::AlreadyExists,
@@ -153,7 +165,7 @@ impl Error {
     /// Seconds after which the client should retry, for the cases that have one.
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
-            Self::Overloaded { retry_after_s, .. } => Some(*retry_after_s),
+            Self::Overloaded { retry_after_s, .. } | Self::TooManyWatches { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
     }

@@ -98,6 +98,10 @@ impl Application {
         let health = tokio::spawn(report_health(self.service.clone(), health, database_ok, stop_rx.clone()));
         let grpc = tonic::transport::Server::builder()
             .timeout(timeout)
+            // A watch of a quiet site sends nothing for hours: pings find a client that vanished without
+            // closing its connection, whose watch would otherwise hold its place for ever.
+            .http2_keepalive_interval(Some(GRPC_KEEPALIVE_INTERVAL))
+            .http2_keepalive_timeout(Some(GRPC_KEEPALIVE_TIMEOUT))
             .layer(crate::grpc::MetricsLayer::new(metrics))
             .add_routes(routes)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx.clone()));
@@ -110,6 +114,8 @@ impl Application {
         shutdown.await;
         tracing::info!("shutting down");
         let _ = stop_tx.send(true);
+        // Open watches would hold their connections for the whole grace period.
+        self.service.end_watches();
         let drained = tokio::time::timeout(grace, async {
             let (h, g) = tokio::join!(http, grpc);
             h??;
@@ -133,6 +139,10 @@ impl Application {
 async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
+
+/// How often an idle gRPC connection is pinged, and how long the answer may take before it is closed.
+const GRPC_KEEPALIVE_INTERVAL: Duration = Duration::from_secs(30);
+const GRPC_KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How often the gRPC health service re-checks the database.
 const HEALTH_PROBE_INTERVAL: Duration = Duration::from_secs(2);

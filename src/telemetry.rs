@@ -8,7 +8,7 @@ use std::time::Instant;
 use axum::extract::{MatchedPath, Request, State};
 use axum::middleware::Next;
 use axum::response::Response;
-use prometheus::{HistogramOpts, HistogramVec, IntCounterVec, Opts, Registry, TextEncoder};
+use prometheus::{HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
 
 use crate::config::{LogConfig, LogFormat};
 
@@ -33,6 +33,7 @@ pub struct Metrics {
     latency: HistogramVec,
     grpc_calls: IntCounterVec,
     grpc_latency: HistogramVec,
+    watches_open: IntGauge,
 }
 
 impl Metrics {
@@ -66,13 +67,16 @@ impl Metrics {
             &grpc_labels,
         )
         .expect("valid metric");
+        let watches_open =
+            IntGauge::new("changedet_watches_open", "Change watches (SSE and gRPC) open now").expect("valid metric");
+        registry.register(Box::new(watches_open.clone())).expect("unique metric");
         for metric in [&requests, &grpc_calls] {
             registry.register(Box::new(metric.clone())).expect("unique metric");
         }
         for metric in [&latency, &grpc_latency] {
             registry.register(Box::new(metric.clone())).expect("unique metric");
         }
-        Self { registry, requests, latency, grpc_calls, grpc_latency }
+        Self { registry, requests, latency, grpc_calls, grpc_latency, watches_open }
     }
 
     /// Counts and times one ended gRPC call.
@@ -80,6 +84,11 @@ impl Metrics {
         let labels = [service, method, code];
         self.grpc_calls.with_label_values(&labels).inc();
         self.grpc_latency.with_label_values(&labels).observe(seconds);
+    }
+
+    /// Sets how many change watches are open (read from the service when the metrics are scraped).
+    pub fn set_watches_open(&self, open: usize) {
+        self.watches_open.set(i64::try_from(open).unwrap_or(i64::MAX));
     }
 
     /// The Prometheus text exposition of every metric.

@@ -112,9 +112,13 @@ async fn detects_stores_and_serves_results(backend: Backend) {
     let live = runs(RunKind::Live);
     let options = json!({"return_probability": true, "return_attention": true, "pairing": {"sequence_half_length": 2}});
     let (mut overlapping, mut ious) = (0, Vec::new());
+    // A dashboard watching the site hears of each detection as it is stored.
+    let watch = server.client.get(server.url(&format!("/v1/sites/{SITE}/changes/watch"))).send().await.unwrap();
+    let mut watch = common::SseReader::new(watch);
     for (_, frame) in &live {
         let (status, body) = detect(&server, frame, options.clone()).await;
         assert_eq!(status, 201, "{body}");
+        assert_eq!(watch.next_change().await, body["id"].as_str().unwrap());
         let mask = png_field(&body, "mask_png");
         assert_eq!(mask.dimensions(), (640, 480));
         assert!(mask.pixels().all(|p| p[0] == 0 || p[0] == 255));

@@ -3,7 +3,7 @@
 mod common;
 
 use changedet::grpc::pb;
-use common::{Backend, TestData, TestServer, jpeg, metadata};
+use common::{Backend, SseReader, TestData, TestServer, jpeg, metadata, stored_detection};
 use serde_json::json;
 
 /// A site with a straight run "a" of 30 frames along +x every 0.2 m, and a
@@ -461,41 +461,9 @@ on_both_backends!(
     operations_endpoints_answer,
     site_names_are_limited_in_length_and_free_of_control_characters,
     changes_are_listed_newest_first_filtered_and_paged,
+    changes_are_watched_as_they_are_stored,
+    a_watch_that_falls_behind_reads_back_what_it_missed,
 );
-
-/// A stored detection as the detection path writes it (its blobs are not needed to list it).
-fn stored_detection(site: &str, minute: u32, confidence: f64, x: f64) -> changedet::domain::Detection {
-    use changedet::domain::{Detection, PairedFrame, Pose, RunId, SiteId, StageSwitches};
-    let at = chrono::DateTime::parse_from_rfc3339(&format!("2026-12-02T09:{minute:02}:00Z")).unwrap().to_utc();
-    Detection {
-        id: uuid::Uuid::new_v4(),
-        site: SiteId::parse(site).unwrap(),
-        pose: Pose::new(x, 0.0, 0.0).unwrap(),
-        captured_at: at,
-        created_at: at,
-        width: 64,
-        height: 48,
-        reference: PairedFrame {
-            id: uuid::Uuid::new_v4(),
-            run: RunId::parse("a").unwrap(),
-            index: 0,
-            distance_m: 0.1,
-            yaw_difference_deg: 0.0,
-        },
-        sequence: vec![],
-        stages: StageSwitches { warp: true, attention: true, uncertainty: false },
-        polarity: changedet::vision::attention::Polarity::Unexplained,
-        threshold: 0.5,
-        regions: vec![],
-        changed_pixels: 0,
-        frame_confidence: confidence,
-        timings: vec![],
-        models: vec![],
-        live_key: "images/00/live".into(),
-        mask_key: "images/00/mask".into(),
-        probability_key: "images/00/probability".into(),
-    }
-}
 
 async fn changes_are_listed_newest_first_filtered_and_paged(backend: Backend) {
     let data = TestData::new(backend).await;
@@ -591,4 +559,179 @@ async fn changes_are_listed_newest_first_filtered_and_paged(backend: Backend) {
     assert_eq!(status, 404);
     let (status, body) = server.get_json("/v1/sites/lab/changes?colour=red").await;
     assert_eq!(status, 400, "{body}");
+}
+
+async fn changes_are_watched_as_they_are_stored(backend: Backend) {
+    use tokio_stream::StreamExt;
+    let data = TestData::new(backend).await;
+    let mut config = data.config();
+    config.limits.max_watches = 4;
+    let server = TestServer::start(config).await;
+    server.create_site("lab").await;
+    server.create_site("other").await;
+    let watch = |query: &str| server.client.get(server.url(&format!("/v1/sites/lab/changes/watch{query}"))).send();
+    let mut grpc = pb::change_detection_client::ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap();
+    let grpc_watch =
+        |after: &str| pb::WatchChangesRequest { site_id: "lab".into(), after: after.into(), ..Default::default() };
+
+    // Two watches from now on: SSE filtered by confidence and place, gRPC without filters.
+    let mut confident = SseReader::new(watch("?min_confidence=0.5&x_max=4.5").await.unwrap());
+    let mut every = grpc.watch_changes(grpc_watch("")).await.unwrap().into_inner();
+    let store = |d: changedet::domain::Detection| {
+        let service = server.service.clone();
+        async move {
+            service.storage().db.insert_detection(&d).await.unwrap();
+            d.id.to_string()
+        }
+    };
+    let d1 = store(stored_detection("lab", 1, 0.9, 1.0)).await;
+    let d2 = store(stored_detection("lab", 2, 0.2, 2.0)).await;
+    let _elsewhere = store(stored_detection("other", 3, 0.9, 3.0)).await;
+    let d4 = store(stored_detection("lab", 4, 0.8, 4.0)).await;
+    // In the order stored; the filtered-out and the other site's never come (d4 follows them).
+    assert_eq!(confident.next_change().await, d1);
+    assert_eq!(confident.next_change().await, d4);
+    let mut received = Vec::new();
+    for _ in 0..3 {
+        received.push(every.next().await.unwrap().unwrap().id);
+    }
+    assert_eq!(received, [d1.clone(), d2.clone(), d4.clone()]);
+
+    // Resuming: SSE's Last-Event-ID (which replaces `after`), gRPC's `after`: what was stored after that
+    // change comes first, then new changes.
+    let resumed = server
+        .client
+        .get(server.url("/v1/sites/lab/changes/watch?after=not-looked-at"))
+        .header("Last-Event-ID", &d1)
+        .send()
+        .await
+        .unwrap();
+    let mut resumed = SseReader::new(resumed);
+    assert_eq!(resumed.next_change().await, d2);
+    assert_eq!(resumed.next_change().await, d4);
+    let mut resumed_grpc = grpc.watch_changes(grpc_watch(&d2)).await.unwrap().into_inner();
+    assert_eq!(resumed_grpc.next().await.unwrap().unwrap().id, d4);
+    let d5 = store(stored_detection("lab", 5, 0.7, 5.0)).await;
+    let d6 = store(stored_detection("lab", 6, 0.7, 4.2)).await;
+    assert_eq!(resumed.next_change().await, d5);
+    assert_eq!(resumed_grpc.next().await.unwrap().unwrap().id, d5);
+    // x = 5 is outside the first watch's rectangle.
+    assert_eq!(confident.next_change().await, d6);
+    assert_eq!(every.next().await.unwrap().unwrap().id, d5);
+    assert_eq!(every.next().await.unwrap().unwrap().id, d6);
+
+    // Four watches are open, the limit: a fifth is refused on both protocols, with a retry hint.
+    let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.lines().any(|l| l == "changedet_watches_open 4"), "{metrics}");
+    let refused = watch("").await.unwrap();
+    assert_eq!(refused.status(), 503);
+    assert_eq!(refused.headers()["retry-after"], "1");
+    let body: serde_json::Value = refused.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "too_many_watches", "{body}");
+    let status = grpc.watch_changes(grpc_watch("")).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(status.metadata().get("retry-after").unwrap(), "1");
+    // A client that goes frees its place.
+    drop(resumed);
+    let mut again = None;
+    for _ in 0..100 {
+        let r = watch("").await.unwrap();
+        if r.status() == 200 {
+            again = Some(SseReader::new(r));
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let mut again = again.expect("a watch is accepted once another client has gone");
+
+    // Refusals before anything is sent: the field at fault is named.
+    drop(resumed_grpc);
+    let unknown = uuid::Uuid::new_v4();
+    for (path, status, code) in [
+        ("/v1/sites/nowhere/changes/watch", 404, "not_found"),
+        ("/v1/sites/lab/changes/watch?after=nope", 400, "invalid_argument"),
+        (&format!("/v1/sites/lab/changes/watch?after={unknown}"), 404, "not_found"),
+        ("/v1/sites/lab/changes/watch?min_confidence=2", 400, "invalid_argument"),
+        ("/v1/sites/lab/changes/watch?x_min=3&x_max=1", 400, "invalid_argument"),
+        ("/v1/sites/lab/changes/watch?colour=red", 400, "malformed_request"),
+    ] {
+        let (got, body) = server.get_json(path).await;
+        assert_eq!((got, body["error"]["code"].as_str()), (status, Some(code)), "{path}: {body}");
+    }
+    let (_, body) = server.get_json("/v1/sites/lab/changes/watch?after=nope").await;
+    assert!(body["error"]["message"].as_str().unwrap().starts_with("invalid after:"), "{body}");
+    let refused = server
+        .client
+        .get(server.url("/v1/sites/lab/changes/watch"))
+        .header("Last-Event-ID", "nope")
+        .send()
+        .await
+        .unwrap();
+    let body: serde_json::Value = refused.json().await.unwrap();
+    assert!(body["error"]["message"].as_str().unwrap().starts_with("invalid Last-Event-ID:"), "{body}");
+    let (status, body) = server.post_json("/v1/sites/lab/changes/watch", json!({})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (405, Some("method_not_allowed")), "{body}");
+    for (request, code) in [
+        (pb::WatchChangesRequest { site_id: "nowhere".into(), ..Default::default() }, tonic::Code::NotFound),
+        (grpc_watch("nope"), tonic::Code::InvalidArgument),
+        (grpc_watch(&unknown.to_string()), tonic::Code::NotFound),
+        (
+            pb::WatchChangesRequest { site_id: "lab".into(), y_min: Some(f64::NAN), ..Default::default() },
+            tonic::Code::InvalidArgument,
+        ),
+    ] {
+        let refused = grpc.watch_changes(request).await.unwrap_err();
+        assert_eq!(refused.code(), code, "{refused:?}");
+    }
+
+    // Shutting down ends every watch with `unavailable` instead of holding the server for its grace period.
+    server.stop().await;
+    for reader in [&mut confident, &mut again] {
+        let last = reader.next().await.expect("an error event");
+        assert_eq!(last.event, "error", "{last:?}");
+        assert!(last.data.contains("\"unavailable\""), "{last:?}");
+        assert!(reader.next().await.is_none());
+    }
+    let ended = every.next().await.unwrap().unwrap_err();
+    assert_eq!(ended.code(), tonic::Code::Unavailable, "{ended:?}");
+}
+
+async fn a_watch_that_falls_behind_reads_back_what_it_missed(backend: Backend) {
+    use tokio_stream::StreamExt;
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    server.create_site("lab").await;
+    // HTTP/2's smallest windows, so that a client that does not read holds back the server at once.
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .initial_stream_window_size(65_535)
+        .initial_connection_window_size(65_535)
+        .connect()
+        .await
+        .unwrap();
+    let mut grpc = pb::change_detection_client::ChangeDetectionClient::new(channel);
+    let request = pb::WatchChangesRequest { site_id: "lab".into(), ..Default::default() };
+    let mut watch = grpc.watch_changes(request).await.unwrap().into_inner();
+    // Not read while they are stored: more than the feed's 1024, the watch's 16 and what the windows hold,
+    // so the watch falls behind the feed.
+    let mut stored = std::collections::HashSet::new();
+    for i in 0..1500u32 {
+        let mut d = stored_detection("lab", i % 60, 0.9, 1.0);
+        d.created_at = changedet::domain::now();
+        server.service.storage().db.insert_detection(&d).await.unwrap();
+        stored.insert(d.id.to_string());
+    }
+    let mut received = std::collections::HashSet::new();
+    while received.len() < stored.len() {
+        let change = tokio::time::timeout(std::time::Duration::from_secs(30), watch.next())
+            .await
+            .expect("a change within 30 s")
+            .unwrap()
+            .unwrap();
+        assert!(received.insert(change.id.clone()), "{} came twice", change.id);
+    }
+    assert_eq!(received, stored);
+    server.stop().await;
 }

@@ -133,3 +133,45 @@ async fn a_database_that_cannot_be_reached_is_unavailable_until_it_is_back() {
     assert_eq!(status, 200, "{site}");
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_watch_hears_of_another_replicas_changes_and_of_those_its_lost_listener_missed() {
+    if !common::postgres_available().await {
+        return;
+    }
+    let data = TestData::new(Backend::Postgres).await;
+    let writer = TestServer::start(data.config()).await;
+    // Sites are indexed at start: the watching replica starts once the site exists.
+    writer.create_site("lab").await;
+    let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
+    let mut config = data.config();
+    config.storage.database_url = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
+    let watcher = TestServer::start(config).await;
+    let response = watcher.client.get(watcher.url("/v1/sites/lab/changes/watch")).send().await.unwrap();
+    let mut watch = common::SseReader::new(response);
+    let store = |minute| {
+        let service = writer.service.clone();
+        async move {
+            let mut d = common::stored_detection("lab", minute, 0.9, 1.0);
+            // Stored now, as the detection path stamps it: reading back starts from the watch's clock.
+            d.created_at = changedet::domain::now();
+            service.storage().db.insert_detection(&d).await.unwrap();
+            d.id.to_string()
+        }
+    };
+
+    // Stored by the other replica: heard through PostgreSQL.
+    let first = store(1).await;
+    assert_eq!(watch.next_change().await, first);
+
+    // Stored while the watching replica cannot reach PostgreSQL: its notification is lost, and the
+    // listener's reconnection makes it good from the database, without repeating the first.
+    proxy.cut();
+    let missed = store(2).await;
+    proxy.restore();
+    assert_eq!(watch.next_change().await, missed);
+    let after = store(3).await;
+    assert_eq!(watch.next_change().await, after);
+    watcher.stop().await;
+    writer.stop().await;
+}

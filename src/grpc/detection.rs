@@ -5,9 +5,10 @@
 //! before it is sent, so a client that drops the stream loses nothing it was
 //! already answered. A bad frame gets an error answer and the stream goes on;
 //! after `limits.max_stream_frames` frames the stream ends with
-//! RESOURCE_EXHAUSTED.
+//! RESOURCE_EXHAUSTED. A watch streams the changes stored from its start on (see `service::watch`).
 
 use std::pin::Pin;
+use std::sync::Arc;
 
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
@@ -17,7 +18,9 @@ use super::{convert, pb};
 use crate::domain::Detection;
 use crate::domain::Invalid;
 use crate::error::Error;
-use crate::service::{Caller, ChangeFilter, ChangeImage, DetectInput, DetectOptions, DetectionOutcome, Service};
+use crate::service::{
+    Caller, ChangeFilter, ChangeImage, DetectInput, DetectOptions, DetectionOutcome, Service, WatchFilter,
+};
 
 /// The gRPC face of detection.
 pub struct ChangeDetectionApi {
@@ -35,6 +38,9 @@ type Reply<T> = Result<Response<T>, Status>;
 
 /// Answers of the robot stream.
 pub type DetectStream = Pin<Box<dyn Stream<Item = Result<pb::DetectStreamResponse, Status>> + Send>>;
+
+/// Changes of a watch.
+pub type ChangeStream = Pin<Box<dyn Stream<Item = Result<pb::Change, Status>> + Send>>;
 
 /// Converts a request, refusing what cannot be expressed in the service's options.
 fn detect_input(m: pb::DetectRequest) -> Result<(String, DetectInput), Error> {
@@ -181,6 +187,24 @@ impl ChangeDetection for ChangeDetectionApi {
             changes: changes.into_iter().map(change).collect(),
             next_page_token: next.unwrap_or_default(),
         }))
+    }
+
+    type WatchChangesStream = ChangeStream;
+
+    async fn watch_changes(&self, request: Request<pb::WatchChangesRequest>) -> Reply<ChangeStream> {
+        let m = request.into_inner();
+        let filter = WatchFilter {
+            after: Some(m.after),
+            min_confidence: m.min_confidence,
+            x_min: m.x_min,
+            x_max: m.x_max,
+            y_min: m.y_min,
+            y_max: m.y_max,
+        };
+        let watch = self.service.watch_changes(&Caller::anonymous(), &m.site_id, &filter, None).await?;
+        Ok(Response::new(Box::pin(
+            watch.map(|item| item.map(|d| change(Arc::unwrap_or_clone(d))).map_err(Status::from)),
+        )))
     }
 
     async fn get_change(&self, request: Request<pb::GetChangeRequest>) -> Reply<pb::Change> {

@@ -8,6 +8,7 @@ mod error;
 mod handlers;
 mod multipart;
 mod ops;
+mod watch;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -68,6 +69,7 @@ pub struct AppState {
         handlers::list_changes,
         handlers::get_change,
         handlers::change_image,
+        watch::watch_changes,
         ops::healthz,
         ops::readyz,
         ops::metrics,
@@ -109,16 +111,23 @@ pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration
             }
         }))
         .timeout(request_timeout);
-    Router::new()
+    let timed = Router::new()
         .merge(references)
         .merge(json)
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
+        .layer(timeout);
+    Router::new()
+        .merge(timed)
+        // Outside the time limit, which would cut it: a watch is meant to stay open.
+        .route(
+            "/v1/sites/{site_id}/changes/watch",
+            get(watch::watch_changes).layer(DefaultBodyLimit::max(JSON_BODY_LIMIT)),
+        )
         .fallback(|| async { Error::NotFound("route".into()) })
         .method_not_allowed_fallback(|method: http::Method| async move { Error::MethodNotAllowed(method.to_string()) })
-        .layer(timeout)
         .layer(axum::middleware::from_fn_with_state(metrics, track_http))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)

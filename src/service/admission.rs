@@ -26,6 +26,11 @@ impl Admission {
         Self { slots: Semaphore::new(workers), workers, wait, retry_after_s }
     }
 
+    /// The retry hint of a refusal, seconds.
+    pub fn retry_after_s(&self) -> u64 {
+        self.retry_after_s
+    }
+
     /// A worker slot, or `Overloaded` once `wait` has passed with every worker busy.
     pub async fn admit(&self) -> Result<SemaphorePermit<'_>> {
         let started = Instant::now();

@@ -8,7 +8,7 @@ use super::references::{foreign_page_token, page_size, parse_time};
 use super::{Caller, Service, decode_image};
 use crate::domain::{Detection, Invalid, MAX_COORDINATE_M, SiteId};
 use crate::error::{Error, Result};
-use crate::storage::DetectionQuery;
+use crate::storage::{DetectionQuery, DetectionScope};
 
 /// The images stored or rendered for a change.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,25 +61,35 @@ impl ChangeFilter {
         if since_us >= until_us {
             return Err(Invalid::new("until", "must be after since").into());
         }
-        let min_confidence = self.min_confidence.unwrap_or(0.0);
-        if !(0.0..=1.0).contains(&min_confidence) {
-            return Err(Invalid::new("min_confidence", format!("must be in [0, 1], got {min_confidence}")).into());
-        }
-        let bound = |field: &str, value: Option<f64>, default: f64| match value {
-            None => Ok(default),
-            Some(v) if v.is_finite() && v.abs() <= MAX_COORDINATE_M => Ok(v),
-            Some(v) => Err(Error::from(Invalid::new(field, format!("must be within ±{MAX_COORDINATE_M} m, got {v}")))),
-        };
-        let x = [bound("x_min", self.x_min, -MAX_COORDINATE_M)?, bound("x_max", self.x_max, MAX_COORDINATE_M)?];
-        let y = [bound("y_min", self.y_min, -MAX_COORDINATE_M)?, bound("y_max", self.y_max, MAX_COORDINATE_M)?];
-        for (field, [lo, hi]) in [("x_max", x), ("y_max", y)] {
-            if lo > hi {
-                return Err(Invalid::new(field, format!("must be at least the minimum, got {hi} < {lo}")).into());
-            }
-        }
+        let scope = scope(self.min_confidence, [self.x_min, self.x_max, self.y_min, self.y_max])?;
         let after = self.page_token.as_deref().filter(|t| !t.is_empty()).map(decode_change_token).transpose()?;
-        Ok(DetectionQuery { since_us, until_us, min_confidence, x, y, after, limit: page_size(self.limit)? })
+        Ok(DetectionQuery { since_us, until_us, scope, after, limit: page_size(self.limit)? })
     }
+}
+
+/// The scope of a listing or a watch from its filters (`x_min`, `x_max`, `y_min`, `y_max`), each checked;
+/// the field at fault is named.
+pub(super) fn scope(
+    min_confidence: Option<f64>,
+    [x_min, x_max, y_min, y_max]: [Option<f64>; 4],
+) -> Result<DetectionScope> {
+    let min_confidence = min_confidence.unwrap_or(0.0);
+    if !(0.0..=1.0).contains(&min_confidence) {
+        return Err(Invalid::new("min_confidence", format!("must be in [0, 1], got {min_confidence}")).into());
+    }
+    let bound = |field: &str, value: Option<f64>, default: f64| match value {
+        None => Ok(default),
+        Some(v) if v.is_finite() && v.abs() <= MAX_COORDINATE_M => Ok(v),
+        Some(v) => Err(Error::from(Invalid::new(field, format!("must be within ±{MAX_COORDINATE_M} m, got {v}")))),
+    };
+    let x = [bound("x_min", x_min, -MAX_COORDINATE_M)?, bound("x_max", x_max, MAX_COORDINATE_M)?];
+    let y = [bound("y_min", y_min, -MAX_COORDINATE_M)?, bound("y_max", y_max, MAX_COORDINATE_M)?];
+    for (field, [lo, hi]) in [("x_max", x), ("y_max", y)] {
+        if lo > hi {
+            return Err(Invalid::new(field, format!("must be at least the minimum, got {hi} < {lo}")).into());
+        }
+    }
+    Ok(DetectionScope { min_confidence, x, y })
 }
 
 fn encode_change_token((captured_us, id): (i64, Uuid)) -> String {
@@ -92,7 +102,7 @@ fn decode_change_token(token: &str) -> Result<(i64, Uuid)> {
     Ok((time.parse().map_err(|_| bad())?, Uuid::parse_str(id).map_err(|_| bad())?))
 }
 
-fn parse_change_id(id: &str) -> Result<Uuid> {
+pub(super) fn parse_change_id(id: &str) -> Result<Uuid> {
     Uuid::parse_str(id).map_err(|_| Invalid::new("change_id", format!("must be a UUID, got {id:?}")).into())
 }
 

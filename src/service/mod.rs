@@ -16,6 +16,7 @@ mod png;
 mod references;
 mod site_indexes;
 mod sites;
+mod watch;
 
 use std::sync::Arc;
 
@@ -26,6 +27,7 @@ pub use detect::{AttentionGrid, DetectInput, DetectOptions, DetectionOutcome};
 pub use image_check::{CheckedImage, decode_image};
 pub use pairing::{PairedReference, PairingOutcome, PairingOverrides};
 pub use references::{NearbyReference, RegisterInput};
+pub use watch::{ChangeWatch, SETTLE as WATCH_SETTLE, WatchFilter};
 
 use crate::config::{AttentionConfig, LimitsConfig, StorageConfig};
 use crate::error::{Error, Result};
@@ -35,6 +37,7 @@ use crate::storage::Storage;
 use crate::vision::attention::AttentionParams;
 use grid_cache::GridCache;
 use site_indexes::SiteIndexes;
+use watch::Watches;
 
 /// Who is calling. Today every caller is anonymous; API keys and roles come
 /// with authentication.
@@ -72,6 +75,8 @@ struct Inner {
     models: Arc<Models>,
     /// How long a batch registration may take (see [`batch`]).
     batch_time_limit: std::time::Duration,
+    /// The open change watches.
+    watches: Watches,
 }
 
 /// What `/readyz` reports.
@@ -113,8 +118,20 @@ impl Service {
         let models = Arc::new(models);
         let grids = GridCache::new(attention.reference_grid_cache);
         let attention = attention.params();
-        let inner =
-            Inner { storage, indexes, limits, pairing, attention, grids, cpu, runtime, models, batch_time_limit };
+        let watches = Watches::new(limits.max_watches, cpu.retry_after_s());
+        let inner = Inner {
+            storage,
+            indexes,
+            limits,
+            pairing,
+            attention,
+            grids,
+            cpu,
+            runtime,
+            models,
+            batch_time_limit,
+            watches,
+        };
         Ok(Self { inner: Arc::new(inner) })
     }
 

@@ -6,6 +6,8 @@ use anyhow::Context;
 use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Row};
 
+use super::change_feed::{ChangeFeed, FeedEvent};
+
 static SQLITE_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/sqlite");
 static POSTGRES_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
 
@@ -18,10 +20,11 @@ enum Engine {
     Postgres,
 }
 
-/// A migrated connection pool.
+/// A migrated connection pool, and the feed that announces the changes it stores.
 #[derive(Clone)]
 pub struct Database {
     pub(super) pool: AnyPool,
+    pub(super) feed: ChangeFeed,
 }
 
 impl Database {
@@ -59,7 +62,18 @@ impl Database {
             Engine::Postgres => &POSTGRES_MIGRATIONS,
         };
         migrator.run(&pool).await.context("applying database migrations")?;
-        Ok(Self { pool })
+        let feed = match engine {
+            Engine::Sqlite => ChangeFeed::local(),
+            Engine::Postgres => ChangeFeed::postgres(&url, pool.clone())
+                .await
+                .with_context(|| format!("listening for stored changes ({})", redact(&url)))?,
+        };
+        Ok(Self { pool, feed })
+    }
+
+    /// Every change stored from now on, by this process or (PostgreSQL) by any replica.
+    pub fn subscribe_changes(&self) -> tokio::sync::broadcast::Receiver<FeedEvent> {
+        self.feed.subscribe()
     }
 
     /// A trivial round trip, for readiness.
@@ -70,6 +84,7 @@ impl Database {
 
     /// Closes every connection (at shutdown).
     pub async fn close(&self) {
+        self.feed.stop();
         self.pool.close().await;
     }
 }

@@ -7,6 +7,7 @@
 //! which [`Storage::sweep_orphans`] removes later; never a row without a blob.
 
 mod blobs;
+mod change_feed;
 pub(crate) mod database;
 mod detections;
 mod references;
@@ -15,8 +16,9 @@ mod sites;
 use std::time::Duration;
 
 pub use blobs::BlobStore;
+pub use change_feed::FeedEvent;
 pub use database::Database;
-pub use detections::{DetectionPage, DetectionQuery};
+pub use detections::{DetectionPage, DetectionQuery, DetectionScope, StoredAfter};
 pub use references::ReferencePage;
 
 use crate::config::StorageConfig;

@@ -314,3 +314,104 @@ impl Drop for CuttableProxy {
         self.accept.abort();
     }
 }
+
+/// A stored detection as the detection path writes it (its blobs are not needed to list it).
+pub fn stored_detection(site: &str, minute: u32, confidence: f64, x: f64) -> changedet::domain::Detection {
+    use changedet::domain::{Detection, PairedFrame, Pose, RunId, SiteId, StageSwitches};
+    let at = chrono::DateTime::parse_from_rfc3339(&format!("2026-12-02T09:{minute:02}:00Z")).unwrap().to_utc();
+    Detection {
+        id: uuid::Uuid::new_v4(),
+        site: SiteId::parse(site).unwrap(),
+        pose: Pose::new(x, 0.0, 0.0).unwrap(),
+        captured_at: at,
+        created_at: at,
+        width: 64,
+        height: 48,
+        reference: PairedFrame {
+            id: uuid::Uuid::new_v4(),
+            run: RunId::parse("a").unwrap(),
+            index: 0,
+            distance_m: 0.1,
+            yaw_difference_deg: 0.0,
+        },
+        sequence: vec![],
+        stages: StageSwitches { warp: true, attention: true, uncertainty: false },
+        polarity: changedet::vision::attention::Polarity::Unexplained,
+        threshold: 0.5,
+        regions: vec![],
+        changed_pixels: 0,
+        frame_confidence: confidence,
+        timings: vec![],
+        models: vec![],
+        live_key: "images/00/live".into(),
+        mask_key: "images/00/mask".into(),
+        probability_key: "images/00/probability".into(),
+    }
+}
+
+/// A Server-Sent Events response read event by event.
+pub struct SseReader {
+    body: std::pin::Pin<Box<dyn futures::Stream<Item = reqwest::Result<bytes::Bytes>> + Send>>,
+    buffer: Vec<u8>,
+}
+
+/// One server-sent event.
+#[derive(Debug, Clone)]
+pub struct SseEvent {
+    pub event: String,
+    pub id: Option<String>,
+    pub data: String,
+}
+
+impl SseReader {
+    /// Reads `response`, which must be a 200 `text/event-stream`.
+    pub fn new(response: reqwest::Response) -> Self {
+        assert_eq!(response.status(), 200);
+        assert_eq!(response.headers()["content-type"], "text/event-stream");
+        Self { body: Box::pin(response.bytes_stream()), buffer: Vec::new() }
+    }
+
+    /// The next event, comments skipped; `None` once the stream has ended. Panics after 30 s without one
+    /// (keep-alive comments do not count).
+    pub async fn next(&mut self) -> Option<SseEvent> {
+        use futures::StreamExt;
+        let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(30);
+        loop {
+            if let Some(end) = self.buffer.windows(2).position(|w| w == b"\n\n") {
+                let block = String::from_utf8(self.buffer.drain(..end + 2).collect()).unwrap();
+                let mut event = SseEvent { event: "message".into(), id: None, data: String::new() };
+                let mut fields = 0;
+                for line in block.lines().filter(|l| !l.starts_with(':') && !l.is_empty()) {
+                    let (field, value) = line.split_once(':').unwrap_or((line, ""));
+                    let value = value.strip_prefix(' ').unwrap_or(value).to_owned();
+                    fields += 1;
+                    match field {
+                        "event" => event.event = value,
+                        "id" => event.id = Some(value),
+                        "data" if event.data.is_empty() => event.data = value,
+                        "data" => event.data = format!("{}\n{value}", event.data),
+                        _ => {}
+                    }
+                }
+                if fields > 0 {
+                    return Some(event);
+                }
+                continue;
+            }
+            let chunk = tokio::time::timeout_at(deadline, self.body.next()).await.expect("an event within 30 s");
+            match chunk {
+                Some(bytes) => self.buffer.extend_from_slice(&bytes.unwrap()),
+                None => return None,
+            }
+        }
+    }
+
+    /// The next event, which must be a change: its id.
+    pub async fn next_change(&mut self) -> String {
+        let event = self.next().await.expect("a change before the end of the stream");
+        assert_eq!(event.event, "change", "{event:?}");
+        let change: serde_json::Value = serde_json::from_str(&event.data).unwrap();
+        assert_eq!(change["id"].as_str(), event.id.as_deref(), "{event:?}");
+        event.id.unwrap()
+    }
+}

@@ -109,6 +109,14 @@ listed=$(curl -s "http://$http/v1/sites/smoke/changes")
 check "curl lists both changes, the later capture first" test "$(json '[len(d["changes"]), d["changes"][1]["id"]]' <<<"$listed")" = "[2, '$change_id']"
 glisted=$("$grpcurl" -plaintext -d '{"site_id":"smoke","limit":1,"until":"2026-12-01T11:00:01Z"}' "$grpc" changedet.v1.ChangeDetection/ListChanges)
 check "grpcurl lists the change captured before 11:00:01" grep -q "\"id\": \"$change_id\"" <<<"$glisted"
+# Watching, resumed after the first change: the second (grpcurl's) is replayed, then the stream stays open.
+second_id=$(json 'd["change"]["id"]' <<<"$gdetect")
+watched=$(curl -s -N --max-time 3 -H "Last-Event-ID: $change_id" "http://$http/v1/sites/smoke/changes/watch" || true)
+check "curl watch resumed by Last-Event-ID replays the later change" grep -qx "id: $second_id" <<<"$watched"
+check "curl watch does not repeat the change it resumed after" test "$(grep -c "^id: $change_id" <<<"$watched")" = 0
+gwatched=$("$grpcurl" -plaintext -max-time 3 -d "{\"site_id\":\"smoke\",\"after\":\"$change_id\"}" "$grpc" \
+  changedet.v1.ChangeDetection/WatchChanges 2>&1 || true)
+check "grpcurl watch after the first change streams the later one" grep -q "\"id\": \"$second_id\"" <<<"$gwatched"
 
 # Without ONNX Runtime the server refuses to start and says how to get it.
 missing=$(env -u ORT_DYLIB_PATH CHANGEDET__INFERENCE__ORT_DYLIB_PATH="$work/nowhere.so" CHANGEDET__SERVER__HTTP_ADDR=127.0.0.1:0 \
