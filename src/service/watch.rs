@@ -123,7 +123,7 @@ impl Service {
         let scope = scope(filter.min_confidence, [filter.x_min, filter.x_max, filter.y_min, filter.y_max])?;
         let permit = self.inner.watches.admit()?;
         let db = self.inner.storage.db.clone();
-        let mut delivered = Delivered::since(micros(crate::domain::now()));
+        let mut delivered = Delivered::since(crate::domain::now().timestamp_micros());
         let cursor = match last_event_id.filter(|a| !a.is_empty()) {
             Some(id) => Some(("Last-Event-ID", id)),
             None => filter.after.as_deref().filter(|a| !a.is_empty()).map(|id| ("after", id)),
@@ -138,7 +138,7 @@ impl Service {
                     .get_detection(&site, id)
                     .await?
                     .ok_or_else(|| Error::NotFound(format!("change {id} in site {site} ({field})")))?;
-                delivered = Delivered::since(micros(last.created_at));
+                delivered = Delivered::since(StoredAfter::at(&last).created_us);
                 delivered.first_time(&last);
                 true
             }
@@ -163,10 +163,6 @@ impl Service {
     }
 }
 
-fn micros(t: chrono::DateTime<chrono::Utc>) -> i64 {
-    t.timestamp_micros()
-}
-
 /// The ids a watch delivered lately (with their storage times and when they were delivered) and the
 /// newest storage time among them.
 struct Delivered {
@@ -184,7 +180,7 @@ impl Delivered {
 
     /// Records a change's delivery; false if it was delivered already.
     fn first_time(&mut self, d: &Detection) -> bool {
-        self.first_time_of(d.id, micros(d.created_at), Instant::now())
+        self.first_time_of(d.id, StoredAfter::at(d).created_us, Instant::now())
     }
 
     fn first_time_of(&mut self, id: Uuid, stored_us: i64, now: Instant) -> bool {
@@ -281,7 +277,7 @@ impl Watch {
             };
             let complete = page.len() < READ_BACK_PAGE;
             for d in page {
-                position = StoredAfter { created_us: micros(d.created_at), id: Some(d.id) };
+                position = StoredAfter::at(&d);
                 if self.delivered.first_time(&d) && matches!(self.send(Ok(Arc::new(d))).await, Next::End) {
                     return Next::End;
                 }

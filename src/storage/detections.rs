@@ -53,6 +53,13 @@ pub struct StoredAfter {
     pub id: Option<Uuid>,
 }
 
+impl StoredAfter {
+    /// Just after `d` in storage order.
+    pub fn at(d: &Detection) -> Self {
+        Self { created_us: to_micros(d.created_at), id: Some(d.id) }
+    }
+}
+
 /// A page of detections, newest capture first, and where the next page starts.
 pub struct DetectionPage {
     /// The detections.
