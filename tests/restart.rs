@@ -141,7 +141,6 @@ async fn a_watch_hears_of_another_replicas_changes_and_of_those_its_lost_listene
     }
     let data = TestData::new(Backend::Postgres).await;
     let writer = TestServer::start(data.config()).await;
-    // Sites are indexed at start: the watching replica starts once the site exists.
     writer.create_site("lab").await;
     let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
     let mut config = data.config();
@@ -173,5 +172,160 @@ async fn a_watch_hears_of_another_replicas_changes_and_of_those_its_lost_listene
     let after = store(3).await;
     assert_eq!(watch.next_change().await, after);
     watcher.stop().await;
+    writer.stop().await;
+}
+
+async fn pair_at(server: &TestServer, x: f64) -> (u16, serde_json::Value) {
+    server.post_json("/v1/sites/lab/pair", json!({"pose": {"x": x, "y": 0.0, "yaw": 0.0}})).await
+}
+
+/// The run and index of the reference a pairing matched, if it matched one.
+fn matched((status, body): (u16, serde_json::Value)) -> Option<(String, u64)> {
+    (status == 200).then(|| {
+        let reference = &body["matched"]["reference"];
+        (reference["run_id"].as_str().unwrap().to_owned(), reference["index"].as_u64().unwrap())
+    })
+}
+
+/// The indices of the references within 10 m of (1, 0), sorted.
+async fn indices_near(server: &TestServer) -> Vec<u64> {
+    let (status, near) = server.get_json("/v1/sites/lab/references/near?x=1&y=0&radius_m=10").await;
+    assert_eq!(status, 200, "{near}");
+    let mut indices: Vec<u64> =
+        near["references"].as_array().unwrap().iter().map(|n| n["reference"]["index"].as_u64().unwrap()).collect();
+    indices.sort_unstable();
+    indices
+}
+
+/// Polls `probe` every 50 ms until it returns `Some`, for at most `within` (a notification's delay is
+/// milliseconds; a reconnection takes about a second).
+async fn eventually<T, F: std::future::Future<Output = Option<T>>>(
+    what: &str,
+    within: std::time::Duration,
+    mut probe: impl FnMut() -> F,
+) -> T {
+    let deadline = tokio::time::Instant::now() + within;
+    loop {
+        if let Some(found) = probe().await {
+            return found;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "{what} within {within:?}");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
+const SECONDS_10: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// A server on `data`'s PostgreSQL schema that reaches it through `proxy`, in plain text so that the proxy
+/// can tell its listening connection from the others.
+async fn behind(proxy: &common::CuttableProxy, data: &TestData) -> TestServer {
+    let mut config = data.config();
+    let through_proxy = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
+    config.storage.database_url = format!("{through_proxy}&sslmode=disable");
+    TestServer::start(config).await
+}
+
+/// Replicas share one reference map: a site created, references registered and a run deleted through one
+/// replica reach the pairing of another that started before them, and the replica that made an edit has
+/// it when its request returns; edits made while the other's database listener was cut off are made good
+/// when it reconnects.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_pairs_with_what_another_registered_and_forgets_what_it_deleted() {
+    if !common::postgres_available().await {
+        return;
+    }
+    let data = TestData::new(Backend::Postgres).await;
+    let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
+    let reader = behind(&proxy, &data).await;
+    // The writer hears its own edits back late, so that an answer given before its index has them shows.
+    let slow = common::CuttableProxy::start("127.0.0.1:5432").await;
+    let writer = behind(&slow, &data).await;
+    assert_eq!(slow.delay_listeners(std::time::Duration::from_millis(300)), 1);
+
+    // Each edit returns once the writer heard it back, not at the 5 s limit of that wait.
+    let quick = |started: std::time::Instant| assert!(started.elapsed().as_secs_f64() < 3.0, "{:?}", started.elapsed());
+    let started = std::time::Instant::now();
+    writer.create_site("lab").await;
+    quick(started);
+    assert_eq!(writer.get_json("/v1/sites/lab/runs").await.0, 200, "the writer reads its own site at once");
+    eventually("the other replica's site", SECONDS_10, || async {
+        (reader.get_json("/v1/sites/lab/runs").await.0 == 200).then_some(())
+    })
+    .await;
+    for i in 0..5u32 {
+        let started = std::time::Instant::now();
+        let (status, _) =
+            writer.register("lab", metadata("r1", i.into(), f64::from(i), 0.0, 0.0), jpeg(32, 24, i)).await;
+        assert_eq!(status, 201);
+        quick(started);
+        assert_eq!(matched(pair_at(&writer, f64::from(i) + 0.1).await), Some(("r1".to_owned(), i.into())));
+    }
+    eventually("the other replica's references", SECONDS_10, || async {
+        (indices_near(&reader).await == [0, 1, 2, 3, 4]).then_some(())
+    })
+    .await;
+    assert_eq!(matched(pair_at(&reader, 2.1).await), Some(("r1".to_owned(), 2)));
+
+    let started = std::time::Instant::now();
+    let deleted = writer.client.delete(writer.url("/v1/sites/lab/runs/r1")).send().await.unwrap();
+    assert_eq!(deleted.status(), 200);
+    quick(started);
+    assert_eq!(pair_at(&writer, 2.1).await.0, 422, "the writer forgets its deletion at once");
+    // Until the reader hears of it, a pairing may find the run in its index and not in SQL: 503, retry.
+    let refused = eventually("the deletion on the other replica", SECONDS_10, || async {
+        let (status, body) = pair_at(&reader, 2.1).await;
+        (status == 422).then_some(body)
+    })
+    .await;
+    assert!(refused["error"]["message"].as_str().unwrap().contains("has no references"), "{refused}");
+
+    // Edited while the reader's listener is cut off: its notifications are lost, its reconnection reloads.
+    proxy.cut();
+    writer.create_site("annex").await;
+    for i in 0..3u32 {
+        writer.register("lab", metadata("r2", i.into(), f64::from(i), 0.0, 0.0), jpeg(32, 24, 10 + i)).await;
+    }
+    proxy.restore();
+    let found =
+        eventually("the edits missed while cut off", SECONDS_10, || async { matched(pair_at(&reader, 1.1).await) })
+            .await;
+    assert_eq!(found, ("r2".to_owned(), 1));
+    // A reload adds new sites before it swaps any site's references.
+    assert_eq!(reader.get_json("/v1/sites/annex/runs").await.0, 200);
+    for server in [&writer, &reader] {
+        assert_eq!(indices_near(server).await, [0, 1, 2]);
+    }
+    reader.stop().await;
+    writer.stop().await;
+}
+
+/// A listener connection that dies without a reset (a partition that drops packets, a forgetful NAT) is
+/// found by the listener's liveness check after a quiet spell and replaced; the edits it missed are
+/// reloaded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_listener_whose_connection_dies_silently_is_replaced() {
+    if !common::postgres_available().await {
+        return;
+    }
+    let data = TestData::new(Backend::Postgres).await;
+    let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
+    let reader = behind(&proxy, &data).await;
+    let writer = TestServer::start(data.config()).await;
+    writer.create_site("lab").await;
+    eventually("the other replica's site", SECONDS_10, || async {
+        (reader.get_json("/v1/sites/lab/runs").await.0 == 200).then_some(())
+    })
+    .await;
+
+    assert_eq!(proxy.freeze_listeners(), 1, "the reader's one listening connection");
+    let (status, _) = writer.register("lab", metadata("r1", 0, 0.0, 0.0, 0.0), jpeg(32, 24, 1)).await;
+    assert_eq!(status, 201);
+    // Ten quiet seconds, five for the check to fail, one to reconnect.
+    let found = eventually("the edit missed by the silent connection", 3 * SECONDS_10, || async {
+        matched(pair_at(&reader, 0.1).await)
+    })
+    .await;
+    assert_eq!(found, ("r1".to_owned(), 0));
+    reader.stop().await;
     writer.stop().await;
 }

@@ -4,7 +4,8 @@
 //! Pairing runs on every detection request, so it must not touch SQL: the index
 //! answers "which references" from memory and the service then loads just
 //! those rows. SQL stays the source of truth; the index is rebuilt from it at
-//! start and updated after every committed registration or deletion.
+//! start and updated after every committed registration or deletion, this
+//! replica's or (PostgreSQL) another's (`storage::map_feed`).
 
 mod pairing;
 mod site_map;

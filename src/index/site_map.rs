@@ -66,13 +66,18 @@ impl SiteMap {
         IndexedReference { id, run: key, index, yaw: pose.yaw }
     }
 
-    /// Adds one reference.
-    pub fn insert(&mut self, id: ReferenceId, run: &RunId, index: u64, pose: &Pose) {
+    /// Adds one reference, unless the index has it already (then nothing changes: a replica hears of its
+    /// own registrations again from the database, see `storage::map_feed`). Returns whether it was added.
+    pub fn insert(&mut self, id: ReferenceId, run: &RunId, index: u64, pose: &Pose) -> bool {
         let entry = self.entry(id, run, index, pose);
         let frames = &mut self.runs[entry.run as usize];
         let at = frames.partition_point(|(i, _)| *i < index);
+        if frames[at..].iter().take_while(|(i, _)| *i == index).any(|(_, known)| *known == id) {
+            return false;
+        }
         frames.insert(at, (index, id));
         self.tree.insert(Point::new([pose.x, pose.y], entry));
+        true
     }
 
     /// Removes every reference of `run`; returns how many there were.
@@ -156,6 +161,17 @@ mod tests {
         assert_eq!(map.len(), 5);
         assert!(map.nearest(0.0, 0.0).all(|(e, _, _)| map.run_name(e.run).as_str() == "b"));
         assert_eq!(map.remove_run(&run("a")), 0);
+    }
+
+    #[test]
+    fn a_reference_inserted_twice_is_indexed_once() {
+        let mut map = SiteMap::default();
+        let (id, other) = (ReferenceId::new_v4(), ReferenceId::new_v4());
+        assert!(map.insert(id, &run("a"), 3, &pose(1.0, 0.0)));
+        assert!(map.insert(other, &run("a"), 3, &pose(2.0, 0.0)), "another id at the same index is another reference");
+        assert!(!map.insert(id, &run("a"), 3, &pose(1.0, 0.0)));
+        assert_eq!(map.len(), 2);
+        assert_eq!(map.run_frames(0, 0, 10).len(), 2);
     }
 
     #[test]

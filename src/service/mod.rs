@@ -62,7 +62,8 @@ pub struct Service {
 
 struct Inner {
     storage: Storage,
-    indexes: SiteIndexes,
+    /// Kept equal to the stored map by the storage, which holds it weakly.
+    indexes: Arc<SiteIndexes>,
     limits: LimitsConfig,
     pairing: PairingParams,
     /// Stage 2's matching settings.
@@ -105,7 +106,8 @@ pub struct Settings {
 }
 
 impl Service {
-    /// Builds the service over opened storage, loading the pose index from SQL.
+    /// Builds the service over opened storage, loading the pose index from SQL; the storage keeps it equal
+    /// to the stored map from then on (with PostgreSQL, whichever replica edits it).
     pub async fn new(
         storage: Storage,
         settings: Settings,
@@ -114,7 +116,9 @@ impl Service {
         cpu: Admission,
     ) -> anyhow::Result<Self> {
         let Settings { limits, pairing, attention, batch_time_limit } = settings;
-        let indexes = SiteIndexes::load(&storage.db).await?;
+        let indexes = Arc::new(SiteIndexes::default());
+        let served: Arc<dyn crate::storage::MapIndex> = indexes.clone();
+        storage.db.serve_map_index(Arc::downgrade(&served)).await?;
         let models = Arc::new(models);
         let grids = GridCache::new(attention.reference_grid_cache);
         let attention = attention.params();

@@ -92,8 +92,10 @@ impl Service {
         let mut rows = self.inner.storage.db.get_references(&site, &pairing.sequence).await?;
         rows.sort_by_key(|r| r.index);
         let sequence: Vec<PairedReference> = rows.into_iter().map(|r| PairedReference::new(r, &live)).collect();
+        // The index had it and SQL no longer does: its run was deleted (here or on another replica) between
+        // the two reads. A retry pairs with what is left.
         let matched = sequence.iter().find(|r| r.reference.id == pairing.matched).cloned().ok_or_else(|| {
-            Error::internal(anyhow::anyhow!("matched reference {} missing from SQL", pairing.matched))
+            Error::Unavailable(format!("reference {} was deleted while it was being paired; retry", pairing.matched))
         })?;
         Ok(PairingOutcome { matched, rule: pairing.rule, sequence })
     }

@@ -88,7 +88,7 @@ impl Service {
     }
 
     /// [`Service::register_reference`] that gives up, storing nothing, if `limit` passes while it waits for
-    /// a CPU worker or for the site's writer (the work itself and the insert are never cut short).
+    /// a CPU worker (the work itself and the insert are never cut short).
     pub(super) async fn register_reference_within(
         &self,
         caller: &Caller,
@@ -97,7 +97,7 @@ impl Service {
         limit: Option<&TimeLimit>,
     ) -> Result<Reference> {
         let site = SiteId::parse(site)?;
-        let index = self.inner.indexes.get(&site)?;
+        self.inner.indexes.get(&site)?;
         let run = RunId::parse(&input.run_id)?;
         let pose = parse_pose(input.pose)?;
         let captured_at = parse_time("captured_at", &input.captured_at)?;
@@ -130,26 +130,10 @@ impl Service {
             blob_key,
             descriptor_key,
         };
-        // The row and the in-memory index change together in a task of their own: a request dropped in
-        // between (its time limit, its client gone) would otherwise leave a stored row that pairing does not
-        // see until the next start.
-        let service = self.clone();
-        let limit = limit.copied();
-        let identity = caller.identity.clone();
-        tokio::spawn(async move {
-            let _gate = TimeLimit::maybe(limit.as_ref(), async { Ok(index.writer.lock().await) }).await?;
-            service.inner.storage.db.insert_reference(&reference).await?;
-            index.map.write().expect("site index lock poisoned").insert(
-                reference.id,
-                &reference.run,
-                reference.index,
-                &reference.pose,
-            );
-            tracing::debug!(caller = %identity, site = %reference.site, run = %reference.run, index = reference.index, "reference registered");
-            Ok(reference)
-        })
-        .await
-        .map_err(Error::internal)?
+        // The storage puts the committed row into the pose index too.
+        self.inner.storage.db.insert_reference(&reference).await?;
+        tracing::debug!(caller = %caller.identity, site = %reference.site, run = %reference.run, index = reference.index, "reference registered");
+        Ok(reference)
     }
 
     /// A page of a site's references, optionally of one run, in (run, index) order.
@@ -231,10 +215,9 @@ impl Service {
     pub async fn delete_run(&self, caller: &Caller, site: &str, run: &str) -> Result<u64> {
         let site = SiteId::parse(site)?;
         let run = RunId::parse(run)?;
-        let index = self.inner.indexes.get(&site)?;
-        let _gate = index.writer.lock().await;
+        self.inner.indexes.get(&site)?;
+        // The storage takes the run out of the pose index too.
         let deleted = self.inner.storage.db.delete_run(&site, &run).await?;
-        index.map.write().expect("site index lock poisoned").remove_run(&run);
         tracing::info!(caller = %caller.identity, site = %site, run = %run, deleted, "run deleted");
         Ok(deleted)
     }

@@ -1,10 +1,8 @@
-//! The pose index of every site, kept in step with SQL.
+//! The pose index of every site, kept equal to the stored map by the storage ([`MapIndex`]).
 //!
-//! Each site has a write gate held across "commit the row, update the index",
-//! so that a registration and a run deletion of the same site cannot
-//! interleave and leave the index disagreeing with the database. Readers
-//! (pairing, radius queries) take only the inner read lock and never wait for
-//! SQL.
+//! The storage applies every committed site creation, registration and run deletion, with PostgreSQL every
+//! replica's, in commit order (`storage::map_feed`). Readers (pairing, radius queries) take only a site's
+//! read lock and never wait for SQL.
 
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
@@ -12,42 +10,22 @@ use std::sync::{Arc, RwLock};
 use crate::domain::SiteId;
 use crate::error::{Error, Result};
 use crate::index::SiteMap;
-use crate::storage::Database;
+use crate::storage::{MapEdit, MapIndex, MapSnapshot};
 
-/// One site's index and its write gate.
+/// One site's index.
 #[derive(Default)]
 pub(super) struct SiteIndex {
-    /// Serialises mutations of the site.
-    pub writer: tokio::sync::Mutex<()>,
     /// The index itself.
     pub map: RwLock<SiteMap>,
 }
 
 /// Every site's index.
+#[derive(Default)]
 pub(super) struct SiteIndexes {
     sites: RwLock<HashMap<SiteId, Arc<SiteIndex>>>,
 }
 
 impl SiteIndexes {
-    /// Rebuilds every site's index from SQL.
-    pub async fn load(db: &Database) -> Result<Self> {
-        let mut grouped: HashMap<SiteId, Vec<_>> = HashMap::new();
-        for site in db.list_sites().await? {
-            grouped.entry(site.id).or_default();
-        }
-        for (site, id, run, index, pose) in db.all_poses().await? {
-            grouped.entry(site).or_default().push((id, run, index, pose));
-        }
-        let sites = grouped
-            .into_iter()
-            .map(|(site, refs)| {
-                let index = SiteIndex { writer: tokio::sync::Mutex::new(()), map: RwLock::new(SiteMap::bulk(refs)) };
-                (site, Arc::new(index))
-            })
-            .collect();
-        Ok(Self { sites: RwLock::new(sites) })
-    }
-
     /// The index of an existing site.
     pub fn get(&self, site: &SiteId) -> Result<Arc<SiteIndex>> {
         self.sites
@@ -58,8 +36,82 @@ impl SiteIndexes {
             .ok_or_else(|| Error::NotFound(format!("site {site}")))
     }
 
-    /// Adds the empty index of a new site.
-    pub fn add_site(&self, site: SiteId) {
-        self.sites.write().expect("site index lock poisoned").entry(site).or_default();
+    fn get_or_add(&self, site: &SiteId) -> Arc<SiteIndex> {
+        if let Ok(index) = self.get(site) {
+            return index;
+        }
+        self.sites.write().expect("site index lock poisoned").entry(site.clone()).or_default().clone()
+    }
+}
+
+impl MapIndex for SiteIndexes {
+    fn apply(&self, edit: &MapEdit) {
+        match edit {
+            MapEdit::SiteCreated(site) => drop(self.get_or_add(site)),
+            MapEdit::ReferenceAdded { site, id, run, index, pose } => {
+                self.get_or_add(site).map.write().expect("site index lock poisoned").insert(*id, run, *index, pose);
+            }
+            MapEdit::RunDeleted { site, run } => {
+                self.get_or_add(site).map.write().expect("site index lock poisoned").remove_run(run);
+            }
+        }
+    }
+
+    /// New sites are added first, then each site's map is swapped on its own, so that pairing in other
+    /// sites does not wait.
+    fn replace(&self, snapshot: MapSnapshot) {
+        let mut fresh: HashMap<SiteId, Vec<_>> = snapshot.sites.into_iter().map(|site| (site, Vec::new())).collect();
+        for (site, id, run, index, pose) in snapshot.references {
+            fresh.entry(site).or_default().push((id, run, index, pose));
+        }
+        let fresh: Vec<_> = fresh.into_iter().collect();
+        let indexes: Vec<_> = fresh.iter().map(|(site, _)| self.get_or_add(site)).collect();
+        for (index, (_, references)) in indexes.into_iter().zip(fresh) {
+            *index.map.write().expect("site index lock poisoned") = SiteMap::bulk(references);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::{Pose, RunId};
+
+    fn count(indexes: &SiteIndexes, site: &SiteId) -> Option<usize> {
+        indexes.get(site).map(|i| i.map.read().unwrap().len()).ok()
+    }
+
+    #[test]
+    fn edits_apply_once_and_a_reload_replaces_each_site_in_place() {
+        let indexes = SiteIndexes::default();
+        let (lab, annex) = (SiteId::parse("lab").unwrap(), SiteId::parse("annex").unwrap());
+        let run = RunId::parse("r").unwrap();
+        let added = |index: u64| MapEdit::ReferenceAdded {
+            site: lab.clone(),
+            id: uuid::Uuid::new_v4(),
+            run: run.clone(),
+            index,
+            pose: Pose::new(index as f64, 0.0, 0.0).unwrap(),
+        };
+        assert_eq!(count(&indexes, &lab), None);
+        let first = added(0);
+        for edit in
+            [MapEdit::SiteCreated(lab.clone()), first.clone(), first, added(1), MapEdit::SiteCreated(lab.clone())]
+        {
+            indexes.apply(&edit);
+        }
+        assert_eq!(count(&indexes, &lab), Some(2));
+        let before = Arc::as_ptr(&indexes.get(&lab).unwrap());
+
+        let MapEdit::ReferenceAdded { id, pose, .. } = added(5) else { unreachable!() };
+        indexes.replace(MapSnapshot {
+            sites: vec![lab.clone(), annex.clone()],
+            references: vec![(lab.clone(), id, run.clone(), 5, pose)],
+        });
+        assert_eq!((count(&indexes, &lab), count(&indexes, &annex)), (Some(1), Some(0)));
+        assert_eq!(Arc::as_ptr(&indexes.get(&lab).unwrap()), before, "the same site index, swapped in place");
+
+        indexes.apply(&MapEdit::RunDeleted { site: lab.clone(), run });
+        assert_eq!(count(&indexes, &lab), Some(0));
     }
 }

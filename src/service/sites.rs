@@ -27,7 +27,6 @@ impl Service {
             reference_count: 0,
         };
         self.inner.storage.db.insert_site(&site).await?;
-        self.inner.indexes.add_site(site.id.clone());
         tracing::info!(caller = %caller.identity, site = %site.id, "site created");
         Ok(site)
     }

@@ -6,7 +6,8 @@ use anyhow::Context;
 use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Row};
 
-use super::change_feed::{ChangeFeed, FeedEvent};
+use super::feeds::{FeedEvent, Feeds};
+use super::map_feed::MapIndex;
 
 static SQLITE_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/sqlite");
 static POSTGRES_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
@@ -20,11 +21,11 @@ enum Engine {
     Postgres,
 }
 
-/// A migrated connection pool, and the feed that announces the changes it stores.
+/// A migrated connection pool, and the feeds that announce the changes and map edits it stores.
 #[derive(Clone)]
 pub struct Database {
     pub(super) pool: AnyPool,
-    pub(super) feed: ChangeFeed,
+    pub(super) feed: Feeds,
 }
 
 impl Database {
@@ -63,8 +64,8 @@ impl Database {
         };
         migrator.run(&pool).await.context("applying database migrations")?;
         let feed = match engine {
-            Engine::Sqlite => ChangeFeed::local(),
-            Engine::Postgres => ChangeFeed::postgres(&url, pool.clone())
+            Engine::Sqlite => Feeds::local(),
+            Engine::Postgres => Feeds::postgres(&url, pool.clone())
                 .await
                 .with_context(|| format!("listening for stored changes ({})", redact(&url)))?,
         };
@@ -74,6 +75,13 @@ impl Database {
     /// Every change stored from now on, by this process or (PostgreSQL) by any replica.
     pub fn subscribe_changes(&self) -> tokio::sync::broadcast::Receiver<FeedEvent> {
         self.feed.subscribe()
+    }
+
+    /// Keeps `index` equal to the stored map from now on (see [`super::map_feed`]): loads it, then applies
+    /// every committed site creation, registration and run deletion (with PostgreSQL, every replica's, and
+    /// starts relaying their changes too). Returns once it is loaded. One index per database.
+    pub async fn serve_map_index(&self, index: std::sync::Weak<dyn MapIndex>) -> crate::error::Result<()> {
+        self.feed.serve_map_index(index, &self.pool).await
     }
 
     /// A trivial round trip, for readiness.

@@ -100,11 +100,7 @@ impl Database {
         if self.feed.notified_by_database() {
             let mut tx = self.pool.begin().await?;
             insert.execute(&mut *tx).await?;
-            sqlx::query(super::change_feed::NOTIFY)
-                .bind(super::change_feed::CHANNEL)
-                .bind(detection.id.to_string())
-                .execute(&mut *tx)
-                .await?;
+            self.feed.notify_change(&mut tx, detection.id).await?;
             tx.commit().await?;
         } else {
             insert.execute(&self.pool).await?;

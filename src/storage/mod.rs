@@ -7,18 +7,20 @@
 //! which [`Storage::sweep_orphans`] removes later; never a row without a blob.
 
 mod blobs;
-mod change_feed;
 pub(crate) mod database;
 mod detections;
+mod feeds;
+mod map_feed;
 mod references;
 mod sites;
 
 use std::time::Duration;
 
 pub use blobs::BlobStore;
-pub use change_feed::FeedEvent;
 pub use database::Database;
 pub use detections::{DetectionPage, DetectionQuery, DetectionScope, StoredAfter};
+pub use feeds::FeedEvent;
+pub use map_feed::{MapEdit, MapIndex, MapSnapshot};
 pub use references::ReferencePage;
 
 use crate::config::StorageConfig;

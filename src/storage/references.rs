@@ -5,6 +5,7 @@ use sqlx::any::AnyRow;
 use uuid::Uuid;
 
 use super::database::{Database, is_unique_violation};
+use super::map_feed::{MapEdit, MapSnapshot};
 use super::sites::{column_u64, from_micros, to_micros};
 use crate::domain::{ImageFormat, Pose, Reference, Run, RunId, SiteId};
 use crate::error::{Error, Result};
@@ -52,7 +53,7 @@ fn as_i64(value: u64, field: &str) -> Result<i64> {
 }
 
 impl Database {
-    /// Stores a reference and, if new, its run, in one transaction.
+    /// Stores a reference and, if new, its run, in one transaction, and puts it in every replica's pose index.
     /// [`Error::AlreadyExists`] if the run already has a frame with that index.
     pub async fn insert_reference(&self, reference: &Reference) -> Result<()> {
         let now = to_micros(chrono::Utc::now());
@@ -92,8 +93,7 @@ impl Database {
             }
             Err(e) => return Err(e.into()),
         }
-        tx.commit().await?;
-        Ok(())
+        self.feed.commit_map_edit(tx, MapEdit::added(reference)).await
     }
 
     /// One reference of a site.
@@ -158,30 +158,6 @@ impl Database {
         Ok(ReferencePage { references, next })
     }
 
-    /// Every reference of every site, as the pose index needs them at start.
-    pub async fn all_poses(&self) -> Result<Vec<(SiteId, Uuid, RunId, u64, Pose)>> {
-        let rows = sqlx::query("SELECT id, site_id, run_id, frame_index, x, y, yaw FROM reference_images")
-            .fetch_all(&self.pool)
-            .await?;
-        rows.iter()
-            .map(|row| {
-                let r = (
-                    row.try_get::<String, _>("site_id")?,
-                    row.try_get::<String, _>("id")?,
-                    row.try_get::<String, _>("run_id")?,
-                );
-                Ok((
-                    SiteId::parse(&r.0).map_err(|e| corrupt("site id", e))?,
-                    Uuid::parse_str(&r.1).map_err(|e| corrupt("reference id", e))?,
-                    RunId::parse(&r.2).map_err(|e| corrupt("run id", e))?,
-                    column_u64(row, "frame_index")?,
-                    Pose::new(row.try_get("x")?, row.try_get("y")?, row.try_get("yaw")?)
-                        .map_err(|e| corrupt("pose", e))?,
-                ))
-            })
-            .collect()
-    }
-
     /// The runs of a site, ordered by id.
     pub async fn list_runs(&self, site: &SiteId) -> Result<Vec<Run>> {
         let rows = sqlx::query(
@@ -205,8 +181,8 @@ impl Database {
             .collect()
     }
 
-    /// Deletes a run and its references in one transaction; returns how many
-    /// references went, or [`Error::NotFound`] if the run does not exist.
+    /// Deletes a run and its references in one transaction, and takes them out of every replica's pose
+    /// index; returns how many references went, or [`Error::NotFound`] if the run does not exist.
     pub async fn delete_run(&self, site: &SiteId, run: &RunId) -> Result<u64> {
         let mut tx = self.pool.begin().await?;
         let deleted = sqlx::query("DELETE FROM reference_images WHERE site_id = $1 AND run_id = $2")
@@ -224,7 +200,7 @@ impl Database {
         if runs == 0 {
             return Err(Error::NotFound(format!("run {run} of site {site}")));
         }
-        tx.commit().await?;
+        self.feed.commit_map_edit(tx, MapEdit::RunDeleted { site: site.clone(), run: run.clone() }).await?;
         Ok(deleted)
     }
 
@@ -240,4 +216,34 @@ impl Database {
         .await?;
         Ok(row.is_some())
     }
+}
+
+/// Every site and every reference's place in the map, as the pose index loads them (at start and when it
+/// may have missed edits).
+pub(super) async fn map_snapshot(pool: &sqlx::AnyPool) -> Result<MapSnapshot> {
+    let site_rows = sqlx::query("SELECT id FROM sites").fetch_all(pool).await?;
+    let sites = site_rows
+        .iter()
+        .map(|row| SiteId::parse(&row.try_get::<String, _>("id")?).map_err(|e| corrupt("site id", e)))
+        .collect::<Result<_>>()?;
+    let rows =
+        sqlx::query("SELECT id, site_id, run_id, frame_index, x, y, yaw FROM reference_images").fetch_all(pool).await?;
+    let references = rows
+        .iter()
+        .map(|row| {
+            let r = (
+                row.try_get::<String, _>("site_id")?,
+                row.try_get::<String, _>("id")?,
+                row.try_get::<String, _>("run_id")?,
+            );
+            Ok((
+                SiteId::parse(&r.0).map_err(|e| corrupt("site id", e))?,
+                Uuid::parse_str(&r.1).map_err(|e| corrupt("reference id", e))?,
+                RunId::parse(&r.2).map_err(|e| corrupt("run id", e))?,
+                column_u64(row, "frame_index")?,
+                Pose::new(row.try_get("x")?, row.try_get("y")?, row.try_get("yaw")?).map_err(|e| corrupt("pose", e))?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    Ok(MapSnapshot { sites, references })
 }

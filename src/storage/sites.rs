@@ -5,6 +5,7 @@ use sqlx::Row;
 use sqlx::any::AnyRow;
 
 use super::database::{Database, is_unique_violation};
+use super::map_feed::MapEdit;
 use crate::domain::{Site, SiteId};
 use crate::error::{Error, Result};
 
@@ -36,19 +37,22 @@ fn site_from_row(row: &AnyRow) -> Result<Site> {
 }
 
 impl Database {
-    /// Stores a new site; [`Error::AlreadyExists`] if the id is taken.
+    /// Stores a new site and adds it to every replica's pose index; [`Error::AlreadyExists`] if the id is
+    /// taken.
     pub async fn insert_site(&self, site: &Site) -> Result<()> {
+        let mut tx = self.pool.begin().await?;
         let inserted = sqlx::query("INSERT INTO sites (id, name, created_at_us) VALUES ($1, $2, $3)")
             .bind(site.id.as_str())
             .bind(&site.name)
             .bind(to_micros(site.created_at))
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await;
         match inserted {
-            Ok(_) => Ok(()),
-            Err(e) if is_unique_violation(&e) => Err(Error::AlreadyExists(format!("site {}", site.id))),
-            Err(e) => Err(e.into()),
+            Ok(_) => {}
+            Err(e) if is_unique_violation(&e) => return Err(Error::AlreadyExists(format!("site {}", site.id))),
+            Err(e) => return Err(e.into()),
         }
+        self.feed.commit_map_edit(tx, MapEdit::SiteCreated(site.id.clone())).await
     }
 
     /// One site, if it exists.

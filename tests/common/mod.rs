@@ -261,34 +261,72 @@ pub fn files_below(dir: &Path) -> Vec<PathBuf> {
 
 /// A TCP proxy in front of a real server (PostgreSQL) that a test can cut, as a network partition or a
 /// database restart would: [`CuttableProxy::cut`] resets every open connection and closes new ones at once;
-/// [`CuttableProxy::restore`] lets connections through again.
+/// [`CuttableProxy::restore`] lets connections through again. [`CuttableProxy::freeze_listeners`] silences
+/// the open connections that listen for notifications without closing them, as a partition that sends no
+/// reset does, and [`CuttableProxy::delay_listeners`] holds back what the server sends them (their traffic
+/// must be plain text: `sslmode=disable`).
 pub struct CuttableProxy {
     pub addr: SocketAddr,
     cut: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    connections: std::sync::Arc<std::sync::Mutex<Vec<tokio::task::AbortHandle>>>,
+    connections: std::sync::Arc<std::sync::Mutex<Vec<ProxiedConnection>>>,
     accept: tokio::task::JoinHandle<()>,
+}
+
+/// One connection through a [`CuttableProxy`].
+struct ProxiedConnection {
+    task: tokio::task::AbortHandle,
+    /// Whether the client has sent `LISTEN`.
+    listening: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    freeze: std::sync::Arc<tokio::sync::Notify>,
+    /// How long each chunk from the server is held back, milliseconds.
+    delay_ms: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl CuttableProxy {
     /// Listens on a free loopback port and forwards to `upstream`.
     pub async fn start(upstream: &str) -> Self {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
-        let cut = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let connections = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let cut = Arc::new(AtomicBool::new(false));
+        let connections = Arc::new(std::sync::Mutex::new(Vec::new()));
         let (upstream, is_cut, open) = (upstream.to_owned(), cut.clone(), connections.clone());
         let accept = tokio::spawn(async move {
             while let Ok((mut client, _)) = listener.accept().await {
-                if is_cut.load(std::sync::atomic::Ordering::SeqCst) {
+                if is_cut.load(Ordering::SeqCst) {
                     continue; // dropped: the client's connection closes at once
                 }
                 let upstream = upstream.clone();
+                let listening = Arc::new(AtomicBool::new(false));
+                let freeze = Arc::new(tokio::sync::Notify::new());
+                let delay_ms = Arc::new(AtomicU64::new(0));
+                let (marks, frozen, delay) = (listening.clone(), freeze.clone(), delay_ms.clone());
                 let task = tokio::spawn(async move {
-                    if let Ok(mut server) = tokio::net::TcpStream::connect(&upstream).await {
-                        let _ = tokio::io::copy_bidirectional(&mut client, &mut server).await;
+                    let Ok(mut server) = tokio::net::TcpStream::connect(&upstream).await else { return };
+                    let (mut from_client, mut to_client) = client.split();
+                    let (mut from_server, mut to_server) = server.split();
+                    let upward = pump(&mut from_client, &mut to_server, |chunk| {
+                        if chunk.windows(6).any(|w| w == b"LISTEN") {
+                            marks.store(true, Ordering::SeqCst);
+                        }
+                        std::future::ready(())
+                    });
+                    let downward = pump(&mut from_server, &mut to_client, |_| {
+                        let held = std::time::Duration::from_millis(delay.load(Ordering::SeqCst));
+                        async move {
+                            if !held.is_zero() {
+                                tokio::time::sleep(held).await;
+                            }
+                        }
+                    });
+                    tokio::select! {
+                        _ = async { tokio::join!(upward, downward) } => {}
+                        // Both sockets stay open and nothing more passes, until the test ends.
+                        _ = frozen.notified() => std::future::pending::<()>().await,
                     }
                 });
-                open.lock().unwrap().push(task.abort_handle());
+                open.lock().unwrap().push(ProxiedConnection { task: task.abort_handle(), listening, freeze, delay_ms });
             }
         });
         Self { addr, cut, connections, accept }
@@ -298,13 +336,47 @@ impl CuttableProxy {
     pub fn cut(&self) {
         self.cut.store(true, std::sync::atomic::Ordering::SeqCst);
         for connection in self.connections.lock().unwrap().drain(..) {
-            connection.abort();
+            connection.task.abort();
         }
     }
 
     /// Lets connections through again.
     pub fn restore(&self) {
         self.cut.store(false, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Silences every open connection that has sent `LISTEN`, leaving it open; returns how many. Connections
+    /// made later pass as usual.
+    pub fn freeze_listeners(&self) -> usize {
+        let connections = self.connections.lock().unwrap();
+        let listening = connections.iter().filter(|c| c.listening.load(std::sync::atomic::Ordering::SeqCst));
+        listening.map(|c| c.freeze.notify_one()).count()
+    }
+
+    /// Holds back each chunk that the server sends an open connection that has sent `LISTEN` by `delay`;
+    /// returns how many such connections there are.
+    pub fn delay_listeners(&self, delay: std::time::Duration) -> usize {
+        let connections = self.connections.lock().unwrap();
+        let listening = connections.iter().filter(|c| c.listening.load(std::sync::atomic::Ordering::SeqCst));
+        listening.map(|c| c.delay_ms.store(delay.as_millis() as u64, std::sync::atomic::Ordering::SeqCst)).count()
+    }
+}
+
+/// Copies `from` to `to` chunk by chunk until `from` ends, awaiting `before_passing` on each chunk first.
+async fn pump<F: std::future::Future<Output = ()>>(
+    from: &mut (impl tokio::io::AsyncRead + Unpin),
+    to: &mut (impl tokio::io::AsyncWrite + Unpin),
+    mut before_passing: impl FnMut(&[u8]) -> F,
+) -> std::io::Result<()> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = vec![0u8; 16 * 1024];
+    loop {
+        let n = from.read(&mut buf).await?;
+        if n == 0 {
+            return to.shutdown().await;
+        }
+        before_passing(&buf[..n]).await;
+        to.write_all(&buf[..n]).await?;
     }
 }
 
