@@ -1,5 +1,5 @@
 # Sourced by the benchmark and evaluation scripts: one way to run the release server on a scratch
-# SQLite database and blob folder.
+# SQLite database and blob folder (or on the database that CHANGEDET_BENCH_DATABASE_URL names).
 #   start_release_server WORK   starts `changedet serve` with its data in WORK on free ports, waits until
 #                               /readyz answers 200 and sets SERVER_PID, HTTP_ADDR and GRPC_ADDR
 #   stop_release_server         stops it (also done on exit)
@@ -16,7 +16,8 @@ start_release_server() {
   local work=$1
   mkdir -p "$work"
   CHANGEDET__SERVER__HTTP_ADDR=127.0.0.1:0 CHANGEDET__SERVER__GRPC_ADDR=127.0.0.1:0 \
-    CHANGEDET__STORAGE__DATABASE_URL="sqlite://$work/db.sqlite" CHANGEDET__STORAGE__BLOB_DIR="$work/blobs" \
+    CHANGEDET__STORAGE__DATABASE_URL="${CHANGEDET_BENCH_DATABASE_URL:-sqlite://$work/db.sqlite}" \
+    CHANGEDET__STORAGE__BLOB_DIR="$work/blobs" \
     CHANGEDET__LOG__FILTER="${CHANGEDET__LOG__FILTER:-warn,changedet=info}" \
     "$CHANGEDET_BIN" serve >"$work/server.log" 2>&1 &
   SERVER_PID=$!
