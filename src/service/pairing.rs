@@ -79,7 +79,7 @@ impl Service {
         let index = self.inner.indexes.get(&site)?;
         let live = parse_pose(pose)?;
         let params = overrides.apply(self.inner.pairing)?;
-        let pairing = index.map.read().expect("site index lock poisoned").pair(&live, &params).map_err(|e| {
+        let pairing = index.read().expect("site index lock poisoned").pair(&live, &params).map_err(|e| {
             Error::NoReference(match e.nearest {
                 None => format!("site {site} has no references"),
                 Some((distance, yaw)) => format!(

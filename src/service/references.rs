@@ -174,7 +174,7 @@ impl Service {
             .into());
         }
         let found =
-            index.map.read().expect("site index lock poisoned").within(centre.x, centre.y, radius_m, page_size(limit)?);
+            index.read().expect("site index lock poisoned").within(centre.x, centre.y, radius_m, page_size(limit)?);
         let ids: Vec<Uuid> = found.iter().map(|(id, _)| *id).collect();
         let mut rows = self.inner.storage.db.get_references(&site, &ids).await?;
         let mut nearby = Vec::with_capacity(found.len());

@@ -12,12 +12,8 @@ use crate::error::{Error, Result};
 use crate::index::SiteMap;
 use crate::storage::{MapEdit, MapIndex, MapSnapshot};
 
-/// One site's index.
-#[derive(Default)]
-pub(super) struct SiteIndex {
-    /// The index itself.
-    pub map: RwLock<SiteMap>,
-}
+/// One site's index, shared by the requests that read it and the storage that edits it.
+pub(super) type SiteIndex = RwLock<SiteMap>;
 
 /// Every site's index.
 #[derive(Default)]
@@ -49,10 +45,10 @@ impl MapIndex for SiteIndexes {
         match edit {
             MapEdit::SiteCreated(site) => drop(self.get_or_add(site)),
             MapEdit::ReferenceAdded { site, id, run, index, pose } => {
-                self.get_or_add(site).map.write().expect("site index lock poisoned").insert(*id, run, *index, pose);
+                self.get_or_add(site).write().expect("site index lock poisoned").insert(*id, run, *index, pose);
             }
             MapEdit::RunDeleted { site, run } => {
-                self.get_or_add(site).map.write().expect("site index lock poisoned").remove_run(run);
+                self.get_or_add(site).write().expect("site index lock poisoned").remove_run(run);
             }
         }
     }
@@ -67,7 +63,7 @@ impl MapIndex for SiteIndexes {
         let fresh: Vec<_> = fresh.into_iter().collect();
         let indexes: Vec<_> = fresh.iter().map(|(site, _)| self.get_or_add(site)).collect();
         for (index, (_, references)) in indexes.into_iter().zip(fresh) {
-            *index.map.write().expect("site index lock poisoned") = SiteMap::bulk(references);
+            *index.write().expect("site index lock poisoned") = SiteMap::bulk(references);
         }
     }
 }
@@ -78,7 +74,7 @@ mod tests {
     use crate::domain::{Pose, RunId};
 
     fn count(indexes: &SiteIndexes, site: &SiteId) -> Option<usize> {
-        indexes.get(site).map(|i| i.map.read().unwrap().len()).ok()
+        indexes.get(site).map(|i| i.read().unwrap().len()).ok()
     }
 
     #[test]

@@ -348,17 +348,19 @@ impl CuttableProxy {
     /// Silences every open connection that has sent `LISTEN`, leaving it open; returns how many. Connections
     /// made later pass as usual.
     pub fn freeze_listeners(&self) -> usize {
-        let connections = self.connections.lock().unwrap();
-        let listening = connections.iter().filter(|c| c.listening.load(std::sync::atomic::Ordering::SeqCst));
-        listening.map(|c| c.freeze.notify_one()).count()
+        self.each_listening(|c| c.freeze.notify_one())
     }
 
     /// Holds back each chunk that the server sends an open connection that has sent `LISTEN` by `delay`;
     /// returns how many such connections there are.
     pub fn delay_listeners(&self, delay: std::time::Duration) -> usize {
+        self.each_listening(|c| c.delay_ms.store(delay.as_millis() as u64, std::sync::atomic::Ordering::SeqCst))
+    }
+
+    /// Does `act` to every open connection that has sent `LISTEN`; returns how many there are.
+    fn each_listening(&self, act: impl Fn(&ProxiedConnection)) -> usize {
         let connections = self.connections.lock().unwrap();
-        let listening = connections.iter().filter(|c| c.listening.load(std::sync::atomic::Ordering::SeqCst));
-        listening.map(|c| c.delay_ms.store(delay.as_millis() as u64, std::sync::atomic::Ordering::SeqCst)).count()
+        connections.iter().filter(|c| c.listening.load(std::sync::atomic::Ordering::SeqCst)).map(act).count()
     }
 }
 
