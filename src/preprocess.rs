@@ -102,7 +102,7 @@ fn reference_id(run: usize, index: usize) -> Uuid {
 pub type ReferenceFrames<'a> = HashMap<Uuid, (&'a str, &'a FrameEntry)>;
 
 /// One domain's reference frames indexed as the service indexes a site, and each index id's frame (with its
-/// run's name): what anything pairing simulator frames by the service's rule needs (`examples/flow_eval.rs`
+/// run's name): what anything pairing simulator frames by the service's rule needs (`examples/flow_eval`
 /// too).
 pub fn index_references(entry: &DomainEntry) -> Result<(SiteMap, ReferenceFrames<'_>)> {
     let mut rows = Vec::new();

@@ -28,7 +28,7 @@ pub(super) struct PatchGrid<'a> {
 }
 
 /// Relaxation factor of [`propagate`]'s successive over-relaxation: at 1.8 the fill of a 80 × 60 grid settles
-/// in tens of sweeps, where plain Jacobi sweeps needed about 200 (`examples/flow_eval.rs`).
+/// in tens of sweeps, where plain Jacobi sweeps needed about 200 (`examples/flow_eval`).
 const OVER_RELAXATION: f32 = 1.8;
 
 /// [`propagate`] stops once no patch moved by more than this in a sweep (pixels of the level).
@@ -36,7 +36,7 @@ const PROPAGATION_TOLERANCE_PX: f32 = 0.005;
 
 /// Mean squared residual (intensities in `[0, 1]`) at which a patch's fit anchors the fill half as much as
 /// its texture alone would: an RMS residual of about 4.4 grey levels. Chosen on the project's simulator
-/// (`examples/flow_eval.rs`, median EPE 3.73 px without this term; 3.43 / 3.31 / 3.33 / 3.67 px at 1e-3 /
+/// (`examples/flow_eval`, median EPE 3.73 px without this term; 3.43 / 3.31 / 3.33 / 3.67 px at 1e-3 /
 /// 3e-4 / 1e-4 / 3e-5).
 const HALF_ANCHOR_RESIDUAL: f32 = 3e-4;
 

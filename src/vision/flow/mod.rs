@@ -18,7 +18,7 @@
 //! 4. the patch displacements are densified per pixel (residual- and texture-weighted average) and
 //!    optionally smoothed by a few variational sweeps.
 //!
-//! The defaults were chosen on the project's simulator (`examples/flow_eval.rs`): stopping at level 1
+//! The defaults were chosen on the project's simulator (`examples/flow_eval`): stopping at level 1
 //! (half resolution) and upsampling was both more accurate and 3× faster than refining at full
 //! resolution; the grid fill solved to convergence lowered the median error (3.91 → 3.73 px, textured
 //! pixels 1.63 → 1.41 px) where a few Jacobi sweeps had not, and anchoring it by how well each patch's fit
@@ -123,12 +123,17 @@ fn prior_flow(h: &Homography, p: [f32; 2]) -> Option<[f32; 2]> {
     Some([(q[0] - f64::from(p[0])) as f32, (q[1] - f64::from(p[1])) as f32])
 }
 
-/// One pyramid level: refine patches from `init` and densify.
+/// Adds, for a patch centre at one level, the displacements its refinement may start from besides the
+/// coarser level's.
+type Candidates<'a> = dyn Fn([f32; 2], &mut Vec<[f32; 2]>) + Sync + 'a;
+
+/// One pyramid level: refine patches from `init` (or whichever of the displacements `candidates` adds for
+/// the patch centre fits better) and densify.
 fn level_flow(
     target: &GrayImage,
     source: &GrayImage,
     init: &FlowField,
-    prior: Option<&Homography>,
+    candidates: &Candidates,
     params: &DisParams,
 ) -> FlowField {
     let p = params.patch_size.min(target.width()).min(target.height()).max(2);
@@ -142,10 +147,9 @@ fn level_flow(
             let tpl = Template::new(target, &gx, &gy, origin, p, params.min_gradient);
             let c = tpl.centre();
             let from_coarse = init.sample_clamped(c[0], c[1]);
-            match prior.and_then(|h| prior_flow(h, c)) {
-                Some(from_prior) => tpl.refine(source, &[from_coarse, from_prior], params.iterations),
-                None => tpl.refine(source, &[from_coarse], params.iterations),
-            }
+            let mut starts = vec![from_coarse];
+            candidates(c, &mut starts);
+            tpl.refine(source, &starts, params.iterations)
         })
         .collect();
     propagate(&mut patches, xs.len(), ys.len(), params.propagation_iterations);
@@ -171,6 +175,50 @@ fn seed(tp: &Pyramid, sp: &Pyramid, prior: Option<&Homography>, params: &DisPara
     candidates.into_iter().map(|h| (score(&h), h)).max_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, h)| h)
 }
 
+/// Both frames blurred and in pyramids, as every coarse-to-fine pass needs them.
+struct Pyramids {
+    target: Pyramid,
+    source: Pyramid,
+}
+
+impl Pyramids {
+    fn build(target: &GrayImage, source: &GrayImage, params: &DisParams) -> Self {
+        let (t, s) =
+            rayon::join(|| gaussian_blur(target, params.blur_sigma), || gaussian_blur(source, params.blur_sigma));
+        let min_side = params.min_level_side.max(params.patch_size);
+        let (target, source) = rayon::join(
+            || Pyramid::build(&t, params.max_levels, min_side),
+            || Pyramid::build(&s, params.max_levels, min_side),
+        );
+        Self { target, source }
+    }
+
+    /// Refines from the coarsest level to [`DisParams::finest_level`] and upsamples to full resolution.
+    /// `start(level, w, h)` is the flow the coarsest level starts from; `candidates(level, centre, out)`
+    /// adds the displacements (at that level) each patch is offered besides the coarser level's.
+    fn coarse_to_fine(
+        &self,
+        params: &DisParams,
+        start: impl Fn(usize, usize, usize) -> FlowField,
+        candidates: impl Fn(usize, [f32; 2], &mut Vec<[f32; 2]>) + Sync,
+    ) -> FlowField {
+        let (w, h) = (self.target.level(0).width(), self.target.level(0).height());
+        let coarsest = self.target.len() - 1;
+        let finest = params.finest_level.min(coarsest);
+        let mut flow: Option<FlowField> = None;
+        for l in (finest..=coarsest).rev() {
+            let (tl, sl) = (self.target.level(l), self.source.level(l));
+            let init = match &flow {
+                Some(f) => upsample(f, tl.width(), tl.height(), 2.0),
+                None => start(l, tl.width(), tl.height()),
+            };
+            flow = Some(level_flow(tl, sl, &init, &|c, out| candidates(l, c, out), params));
+        }
+        let flow = flow.expect("at least one level");
+        if finest == 0 { flow } else { upsample(&flow, w, h, (1usize << finest) as f32) }
+    }
+}
+
 /// Dense flow from `target` (live) to `source` (reference): `source_xy = target_xy + flow`.
 ///
 /// `prior`, when given, is a homography taking target pixels to source pixels (full resolution); it seeds
@@ -183,34 +231,50 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
     if (w, h) != (source.width(), source.height()) || w == 0 || h == 0 {
         return FlowField::new(w, h, [0.0, 0.0]);
     }
-    let (t, s) = rayon::join(|| gaussian_blur(target, params.blur_sigma), || gaussian_blur(source, params.blur_sigma));
-    let min_side = params.min_level_side.max(params.patch_size);
-    let (tp, sp) = rayon::join(
-        || Pyramid::build(&t, params.max_levels, min_side),
-        || Pyramid::build(&s, params.max_levels, min_side),
-    );
-    let coarsest = tp.len() - 1;
-    let finest = params.finest_level.min(coarsest);
-    let prior = seed(&tp, &sp, prior, params);
-    let prior = prior.as_ref();
-    let mut flow: Option<FlowField> = None;
-    for l in (finest..=coarsest).rev() {
-        let (tl, sl) = (tp.level(l), sp.level(l));
-        let scale = 0.5f64.powi(l as i32);
-        let prior_l = prior.map(|hm| hm.scaled(scale));
-        let init = match &flow {
-            Some(f) => upsample(f, tl.width(), tl.height(), 2.0),
-            None => match &prior_l {
-                Some(hm) => FlowField::from_fn_par(tl.width(), tl.height(), |x, y| {
-                    prior_flow(hm, [x as f32, y as f32]).unwrap_or([0.0, 0.0])
-                }),
-                None => FlowField::new(tl.width(), tl.height(), [0.0, 0.0]),
-            },
-        };
-        flow = Some(level_flow(tl, sl, &init, prior_l.as_ref(), params));
+    let pyramids = Pyramids::build(target, source, params);
+    let prior = seed(&pyramids.target, &pyramids.source, prior, params);
+    let at_level = |l: usize| prior.as_ref().map(|hm| hm.scaled(0.5f64.powi(l as i32)));
+    pyramids.coarse_to_fine(
+        params,
+        |l, lw, lh| match at_level(l) {
+            Some(hm) => {
+                FlowField::from_fn_par(lw, lh, |x, y| prior_flow(&hm, [x as f32, y as f32]).unwrap_or([0.0, 0.0]))
+            }
+            None => FlowField::new(lw, lh, [0.0, 0.0]),
+        },
+        |l, c, out| out.extend(at_level(l).and_then(|hm| prior_flow(&hm, c))),
+    )
+}
+
+/// Dense flow like [`dense_flow`], guided by full-resolution flow fields instead of a homography: every
+/// patch is also offered each guide's displacement at its centre, and the first guide seeds the coarsest
+/// level (no global translation search). A second pass uses it when a first estimate of the scene exists
+/// (the calibrated stage 1 under evaluation in `examples/flow_eval`), so that patches whose coarse-to-fine
+/// start was wrong by tens of pixels can still lock onto the right match. Without a guide, or with
+/// frames or guides of different sizes, the result is a zero flow of the target's size.
+pub fn dense_flow_guided(
+    target: &GrayImage,
+    source: &GrayImage,
+    guides: &[&FlowField],
+    params: &DisParams,
+) -> FlowField {
+    let (w, h) = (target.width(), target.height());
+    let sized = |f: &&FlowField| (f.width(), f.height()) == (w, h);
+    if (w, h) != (source.width(), source.height()) || w == 0 || h == 0 || guides.is_empty() || !guides.iter().all(sized)
+    {
+        return FlowField::new(w, h, [0.0, 0.0]);
     }
-    let flow = flow.expect("at least one level");
-    if finest == 0 { flow } else { upsample(&flow, w, h, (1usize << finest) as f32) }
+    let pyramids = Pyramids::build(target, source, params);
+    let guide_at = |guide: &FlowField, l: usize, c: [f32; 2]| {
+        let scale = (1usize << l) as f32;
+        let v = guide.sample_clamped(c[0] * scale, c[1] * scale);
+        [v[0] / scale, v[1] / scale]
+    };
+    pyramids.coarse_to_fine(
+        params,
+        |l, lw, lh| FlowField::from_fn_par(lw, lh, |x, y| guide_at(guides[0], l, [x as f32, y as f32])),
+        |l, c, out| out.extend(guides.iter().map(|g| guide_at(g, l, c))),
+    )
 }
 
 #[cfg(test)]

@@ -169,3 +169,44 @@ fn a_prior_that_explains_the_edges_worse_than_the_global_search_is_replaced() {
     let epe = shifted_view_epe(&flow, [dx, dy]);
     assert!(epe < 0.3, "EPE {epe}");
 }
+
+/// Mean end-point error over the pixels of columns `xs` (rows at least `margin` from the border).
+fn band_epe(flow: &FlowField, truth: impl Fn(f32, f32) -> [f32; 2], xs: std::ops::Range<usize>, margin: usize) -> f32 {
+    let (mut s, mut n) = (0.0, 0);
+    for y in margin..flow.height() - margin {
+        for x in xs.clone() {
+            let (f, t) = (flow.get(x, y), truth(x as f32, y as f32));
+            s += (f[0] - t[0]).hypot(f[1] - t[1]);
+            n += 1;
+        }
+    }
+    s / n as f32
+}
+
+#[test]
+fn a_guide_field_leads_each_half_to_its_own_large_displacement() {
+    // The halves move 80 px apart: no single start holds both, a guide a pixel or two off does.
+    let truth = |x: f32, _: f32| if x < 80.0 { [40.0, 0.0] } else { [-40.0, 3.0] };
+    let source = render(160, 128, |x, y| [x, y]);
+    let target = render(160, 128, |x, y| {
+        let t = truth(x, y);
+        [x + t[0], y + t[1]]
+    });
+    let guide = FlowField::from_fn(160, 128, |x, y| {
+        let t = truth(x as f32, y as f32);
+        [t[0] + 1.5, t[1] - 1.0]
+    });
+    let params = DisParams::default();
+    let guided = dense_flow_guided(&target, &source, &[&guide], &params);
+    let plain = dense_flow(&target, &source, None, &params);
+    // Bands 20 px from the seam, where densification blends the two motions.
+    for (half, xs) in [("left", 40..60), ("right", 100..120)] {
+        let g = band_epe(&guided, truth, xs, 12);
+        assert!(g < 0.3, "guided, {half} half: EPE {g}");
+    }
+    let worst_plain = [40..60, 100..120].map(|xs| band_epe(&plain, truth, xs, 12)).into_iter().fold(0.0, f32::max);
+    assert!(worst_plain > 5.0, "without the guide one half should be lost: EPE {worst_plain}");
+    let wrong_size = FlowField::new(80, 64, [0.0, 0.0]);
+    let refused = dense_flow_guided(&target, &source, &[&wrong_size], &params);
+    assert!(refused.data().iter().all(|f| *f == [0.0, 0.0]), "a guide of another size is not used");
+}

@@ -11,9 +11,15 @@
 //! ```text
 //! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05]
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors|oracle] [--variational 5] [--max 3]
+//! cargo run --release --example flow_eval -- --data /tmp/vd_sim --prior descriptors --calibrated slam|true [--passes 3] [--pose-prior 0.02] [--floor 0|1]
 //! ```
 //!
-//! `--generate` renders one live run of `--frames` frames per domain with the simulator's default (`paper`)
+//! `--calibrated` evaluates the candidate stage 1 of `calibrated.rs`, which knows the dataset's camera
+//! (intrinsics and mounting): `slam` from the SLAM poses as the service would, `true` from the simulator's
+//! true poses (a bound). Each pair then also reports how far the true flow lies from the epipolar lines of
+//! the geometry used.
+//!
+//! `--generate` renders (`--seed`, 7 unless given) one live run of `--frames` frames per domain with the simulator's default (`paper`)
 //! settings: its live-run offsets (≤ 0.3 m sideways, ≤ 5° of yaw) and its reference spacing (0.05 m, as the
 //! service's training and test sets); `--reference-spacing 0.3` gives the sparser `small` preset's spacing
 //! that the first measurements used.
@@ -27,6 +33,9 @@
 //! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
 //! `match_reference`); `oracle` is a bound for comparison, the homography fitted to the ground-truth flow.
 
+mod calibrated;
+
+use calibrated::{CalibratedParams, Poses};
 use changedet::domain::Pose;
 use changedet::index::{PairingParams, SiteMap};
 use changedet::preprocess::{ReferenceFrames, index_references};
@@ -70,6 +79,9 @@ struct Args {
     png: Option<PathBuf>,
     dis: DisParams,
     unc: UncertaintyParams,
+    calibrated: Option<Poses>,
+    calibrated_params: CalibratedParams,
+    seed: u64,
 }
 
 fn parse() -> Res<Args> {
@@ -83,6 +95,9 @@ fn parse() -> Res<Args> {
         png: None,
         dis: DisParams::default(),
         unc: UncertaintyParams::default(),
+        calibrated: None,
+        calibrated_params: CalibratedParams::default(),
+        seed: 7,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -91,6 +106,7 @@ fn parse() -> Res<Args> {
             "--data" => a.data = v()?.into(),
             "--generate" => (a.data, a.generate) = (v()?.into(), true),
             "--frames" => a.frames = v()?.parse()?,
+            "--seed" => a.seed = v()?.parse()?,
             "--reference-spacing" => a.reference_spacing_m = v()?.parse()?,
             "--max" => a.max_per_domain = v()?.parse()?,
             "--prior" => {
@@ -106,6 +122,16 @@ fn parse() -> Res<Args> {
                     }
                 }
             }
+            "--calibrated" => {
+                a.calibrated = Some(match v()?.as_str() {
+                    "slam" => Poses::Slam,
+                    "true" => Poses::True,
+                    other => return Err(format!("--calibrated slam|true, not {other}").into()),
+                })
+            }
+            "--passes" => a.calibrated_params.passes = v()?.parse()?,
+            "--pose-prior" => a.calibrated_params.pose_prior = v()?.parse()?,
+            "--floor" => a.calibrated_params.floor = v()?.parse::<u8>()? == 1,
             "--png" => a.png = Some(v()?.into()),
             "--variational" => a.dis.variational_iterations = v()?.parse()?,
             "--stride" => a.dis.patch_stride = v()?.parse()?,
@@ -285,7 +311,7 @@ fn generate(a: &Args) -> Res<()> {
         ..Preset::Paper.config()
     };
     let t = Instant::now();
-    sim::generate(&a.data, &cfg, "flow-eval", 7, &Domain::ALL)?;
+    sim::generate(&a.data, &cfg, "flow-eval", a.seed, &Domain::ALL)?;
     println!("generated {} in {:.1} s", a.data.display(), t.elapsed().as_secs_f64());
     Ok(())
 }
@@ -341,6 +367,33 @@ fn main() -> Res<()> {
             } else {
                 prior
             };
+            let mut epipolar = String::new();
+            if let Some(poses) = a.calibrated {
+                let (calibrated, geometry) = calibrated::align(
+                    &camera,
+                    &lg,
+                    &rg,
+                    al,
+                    (live.slam_pose, reference.slam_pose),
+                    (live.pose, reference.pose),
+                    poses,
+                    &a.dis,
+                    &a.unc,
+                    &a.calibrated_params,
+                );
+                al = calibrated;
+                let mut d: Vec<f32> = (0..w * h)
+                    .step_by(7)
+                    .filter(|&i| gt.valid[i])
+                    .map(|i| {
+                        let (x, f) = ([(i % w) as f64 + 0.5, (i / w) as f64 + 0.5], gt.flow[i]);
+                        geometry.epipolar_distance(x, [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])]) as f32
+                    })
+                    .collect();
+                if !d.is_empty() {
+                    epipolar = format!("; true flow {:.2} px off the epipolar lines", median(&mut d));
+                }
+            }
             secs.push(t.elapsed().as_secs_f64());
             if let Some(dir) = &a.png {
                 write_debug(dir, &format!("{}_{}", d.domain.name(), live.index), &lg, &rg, &al, &gt)?;
@@ -370,7 +423,7 @@ fn main() -> Res<()> {
             let mut gm = gt_mag.clone();
             let mut fe = frame_epe.clone();
             println!(
-                "{:9} live {:3} ↔ ref {:3}: median |gt flow| {:6.2} px, median EPE {:6.3} px, {:5.1}% valid static; textured {:5.1}% EPE {:6.3}; prior EPE {:6.3}",
+                "{:9} live {:3} ↔ ref {:3}: median |gt flow| {:6.2} px, median EPE {:6.3} px, {:5.1}% valid static; textured {:5.1}% EPE {:6.3}; prior EPE {:6.3}{epipolar}",
                 d.domain.name(),
                 live.index,
                 reference.index,
