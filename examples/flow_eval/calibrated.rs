@@ -21,6 +21,7 @@
 //!
 //! Measured in `docs/results.md` (nineteenth session). What it costs and what it does not solve are there.
 
+use changedet::sim::math::Vec3;
 use changedet::sim::{Camera, Pose2};
 use changedet::vision::GrayImage;
 use changedet::vision::flow::{DisParams, FlowField, dense_flow_guided};
@@ -75,16 +76,14 @@ pub struct Geometry {
     floor: Vector3<f64>,
 }
 
-/// The camera's axes (rows: right, down, forward) and optical centre in the map frame.
+/// The camera's axes (rows: right, down, forward) and optical centre in the map frame, from the simulator's
+/// own camera model (`Camera::frame`), so that the two cannot drift apart.
 fn camera_axes(camera: &Camera, pose: Pose2) -> (Matrix3<f64>, Vector3<f64>) {
-    let (sy, cy) = pose.yaw.sin_cos();
-    let (sp, cp) = camera.pitch_rad.sin_cos();
-    let forward = Vector3::new(cy * cp, sy * cp, -sp);
-    let right = Vector3::new(sy, -cy, 0.0);
-    let down = forward.cross(&right);
+    let frame = camera.frame(pose);
+    let v = |a: Vec3| Vector3::new(f64::from(a.x), f64::from(a.y), f64::from(a.z));
     (
-        Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]),
-        Vector3::new(pose.x, pose.y, camera.height_m),
+        Matrix3::from_rows(&[v(frame.right).transpose(), v(frame.down).transpose(), v(frame.forward).transpose()]),
+        v(frame.origin),
     )
 }
 
@@ -151,15 +150,17 @@ impl Geometry {
         self.floor.dot(&homogeneous(x)).max(0.0)
     }
 
-    /// The factor on the baseline that puts the densest group of matches well below the horizon on the
-    /// floor (a histogram of `ρ / ρ_floor` over [0.5, 2], 5 % bins smoothed over 5), or `None` with fewer
-    /// than 20 such matches. Objects on the floor only raise the ratio, so the floor is the low mode.
-    fn floor_scale(&self, matches: &[([f64; 2], [f64; 2])]) -> Option<f64> {
+    /// The factor on the baseline that puts the densest group of matches well below the horizon (and
+    /// within `max_epipolar_px` of their lines) on the floor: the mode of `ρ / ρ_floor` over [0.5, 2], in
+    /// logarithmic bins 1.4 % wide counted five at a time (about ±3 %); `None` where that peak holds fewer
+    /// than 20 matches. The floor is taken to be the largest surface below the horizon; where objects
+    /// there outnumber it, the baseline is scaled onto them.
+    fn floor_scale(&self, matches: &[([f64; 2], [f64; 2])], max_epipolar_px: f64) -> Option<f64> {
         const BINS: usize = 101;
         let mut hist = [0.0f64; BINS];
         for &(x, y) in matches {
             let floor = self.floor_inverse_depth(x);
-            if floor < 0.1 || self.epipolar_distance(x, y) > 1.0 {
+            if floor < 0.1 || self.epipolar_distance(x, y) > max_epipolar_px {
                 continue;
             }
             let ratio = self.inverse_depth(x, y) / floor;
@@ -211,6 +212,10 @@ pub fn refine_pose(
     // (half-range m, step m, half-range °, step °, truncation px)
     const STAGES: [(f64, f64, f64, f64, f64); 3] =
         [(0.10, 0.01, 1.5, 0.1, 3.0), (0.012, 0.003, 0.12, 0.02, 1.5), (0.004, 0.001, 0.025, 0.005, 1.0)];
+    if matches.is_empty() {
+        // Nothing to fit: every pose would cost the same.
+        return slam;
+    }
     let sigma_yaw = POSE_SIGMA_YAW_DEG.to_radians();
     let mut best = slam;
     for (range_m, step_m, range_deg, step_deg, tau) in STAGES {
@@ -323,8 +328,10 @@ fn geometric_flow(
         own.iter().enumerate().filter_map(|(i, r)| r.map(|rho| (i, rho, f64::from(1.0 - unc.data()[i])))).collect();
     let (gw, gh, cells) = fill(target, &seeds);
     let filled = |x: [f64; 2]| {
-        let gx = ((x[0] - 0.5) / CELL_PX as f64 - 0.5).clamp(0.0, (gw - 1) as f64);
-        let gy = ((x[1] - 0.5) / CELL_PX as f64 - 0.5).clamp(0.0, (gh - 1) as f64);
+        // Cell c covers pixels [c·CELL_PX, (c + 1)·CELL_PX) of the simulator's continuous coordinates, so
+        // its centre is at (c + 0.5)·CELL_PX.
+        let gx = (x[0] / CELL_PX as f64 - 0.5).clamp(0.0, (gw - 1) as f64);
+        let gy = (x[1] / CELL_PX as f64 - 0.5).clamp(0.0, (gh - 1) as f64);
         let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(gw - 1), (y0 + 1).min(gh - 1));
         let (fx, fy) = (gx - x0 as f64, gy - y0 as f64);
@@ -353,10 +360,11 @@ impl Geometries {
         live: Pose2,
         reference: Pose2,
         matches: Option<&[([f64; 2], [f64; 2])]>,
-        floor: bool,
+        params: &CalibratedParams,
     ) -> Self {
         let (forward, backward) = (Geometry::new(camera, live, reference), Geometry::new(camera, reference, live));
-        match matches.filter(|_| floor).and_then(|m| forward.floor_scale(m)) {
+        let scale = matches.filter(|_| params.floor).and_then(|m| forward.floor_scale(m, params.max_epipolar_px));
+        match scale {
             Some(q) => Self { forward: forward.scaled(q), backward: backward.scaled(q) },
             None => Self { forward, backward },
         }
@@ -390,32 +398,29 @@ pub fn align(
     params: &CalibratedParams,
 ) -> (Alignment, Geometry) {
     let geometries = |al: &Alignment| match poses {
-        Poses::True => Geometries::new(camera, truth.0, truth.1, None, false),
+        Poses::True => Geometries::new(camera, truth.0, truth.1, None, params),
         Poses::Slam => {
             let matches = confident_matches(&al.flow, &al.uncertainty, MATCH_STEP, params.max_uncertainty);
             let corrected = refine_pose(camera, slam.0, slam.1, &matches, params.pose_prior);
-            Geometries::new(camera, corrected, slam.1, Some(&matches), params.floor)
+            Geometries::new(camera, corrected, slam.1, Some(&matches), params)
         }
     };
     let mut al = first;
     let mut geo = geometries(&al);
-    let mut backward_unc =
-        uncertainty(reference, live, &al.backward, &al.flow, unc_params).unwrap_or_else(|_| al.uncertainty.clone());
     let mut guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
     for _ in 1..params.passes {
+        let Ok(backward_unc) = uncertainty(reference, live, &al.backward, &al.flow, unc_params) else {
+            break;
+        };
         let backward_guide = geometric_flow(reference, &al.backward, &backward_unc, &geo.backward, params);
         let (flow, backward) = rayon::join(
             || dense_flow_guided(live, reference, &[&guide], dis),
             || dense_flow_guided(reference, live, &[&backward_guide], dis),
         );
-        let (Ok(forward_unc), Ok(back_unc)) = (
-            uncertainty(live, reference, &flow, &backward, unc_params),
-            uncertainty(reference, live, &backward, &flow, unc_params),
-        ) else {
+        let Ok(forward_unc) = uncertainty(live, reference, &flow, &backward, unc_params) else {
             break;
         };
         al = Alignment { flow, backward, uncertainty: forward_unc };
-        backward_unc = back_unc;
         geo = geometries(&al);
         guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
     }

@@ -9,7 +9,7 @@
 //! mean-EPE curve, against the oracle that removes the largest errors first).
 //!
 //! ```text
-//! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05]
+//! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05] [--seed 7]
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors|oracle] [--variational 5] [--max 3]
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim --prior descriptors --calibrated slam|true [--passes 3] [--pose-prior 0.02] [--floor 0|1]
 //! ```
@@ -129,9 +129,20 @@ fn parse() -> Res<Args> {
                     other => return Err(format!("--calibrated slam|true, not {other}").into()),
                 })
             }
-            "--passes" => a.calibrated_params.passes = v()?.parse()?,
+            "--passes" => {
+                a.calibrated_params.passes = v()?.parse()?;
+                if a.calibrated_params.passes == 0 {
+                    return Err("--passes counts the service's own DIS pass too: at least 1".into());
+                }
+            }
             "--pose-prior" => a.calibrated_params.pose_prior = v()?.parse()?,
-            "--floor" => a.calibrated_params.floor = v()?.parse::<u8>()? == 1,
+            "--floor" => {
+                a.calibrated_params.floor = match v()?.as_str() {
+                    "1" => true,
+                    "0" => false,
+                    other => return Err(format!("--floor 0|1, not {other}").into()),
+                }
+            }
             "--png" => a.png = Some(v()?.into()),
             "--variational" => a.dis.variational_iterations = v()?.parse()?,
             "--stride" => a.dis.patch_stride = v()?.parse()?,
@@ -367,9 +378,9 @@ fn main() -> Res<()> {
             } else {
                 prior
             };
-            let mut epipolar = String::new();
+            let mut geometry = None;
             if let Some(poses) = a.calibrated {
-                let (calibrated, geometry) = calibrated::align(
+                let (calibrated, used) = calibrated::align(
                     &camera,
                     &lg,
                     &rg,
@@ -381,20 +392,24 @@ fn main() -> Res<()> {
                     &a.unc,
                     &a.calibrated_params,
                 );
-                al = calibrated;
-                let mut d: Vec<f32> = (0..w * h)
+                (al, geometry) = (calibrated, Some(used));
+            }
+            secs.push(t.elapsed().as_secs_f64());
+            let epipolar = geometry.map_or(String::new(), |g| {
+                let mut off: Vec<f32> = (0..w * h)
                     .step_by(7)
                     .filter(|&i| gt.valid[i])
                     .map(|i| {
                         let (x, f) = ([(i % w) as f64 + 0.5, (i / w) as f64 + 0.5], gt.flow[i]);
-                        geometry.epipolar_distance(x, [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])]) as f32
+                        g.epipolar_distance(x, [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])]) as f32
                     })
                     .collect();
-                if !d.is_empty() {
-                    epipolar = format!("; true flow {:.2} px off the epipolar lines", median(&mut d));
+                if off.is_empty() {
+                    String::new()
+                } else {
+                    format!("; true flow {:.2} px off the epipolar lines", median(&mut off))
                 }
-            }
-            secs.push(t.elapsed().as_secs_f64());
+            });
             if let Some(dir) = &a.png {
                 write_debug(dir, &format!("{}_{}", d.domain.name(), live.index), &lg, &rg, &al, &gt)?;
             }

@@ -18,6 +18,10 @@
 //! 4. the patch displacements are densified per pixel (residual- and texture-weighted average) and
 //!    optionally smoothed by a few variational sweeps.
 //!
+//! [`dense_flow_guided`] runs the same pyramid from flow fields instead of a homography (offered to every
+//! patch, the first seeding the coarsest level, no global search): a later pass, once a first estimate of
+//! the scene exists.
+//!
 //! The defaults were chosen on the project's simulator (`examples/flow_eval`): stopping at level 1
 //! (half resolution) and upsampling was both more accurate and 3× faster than refining at full
 //! resolution; the grid fill solved to convergence lowered the median error (3.91 → 3.73 px, textured

@@ -29,12 +29,16 @@ fn render(w: usize, h: usize, g: impl Fn(f32, f32) -> [f32; 2]) -> GrayImage {
 
 /// Mean end-point error over pixels at least `margin` from the border.
 fn interior_epe(flow: &FlowField, truth: impl Fn(f32, f32) -> [f32; 2], margin: usize) -> f32 {
+    band_epe(flow, truth, margin..flow.width() - margin, margin)
+}
+
+/// Mean end-point error over the columns `xs`, in rows at least `margin` from the border.
+fn band_epe(flow: &FlowField, truth: impl Fn(f32, f32) -> [f32; 2], xs: std::ops::Range<usize>, margin: usize) -> f32 {
     let (mut s, mut n) = (0.0, 0);
     for y in margin..flow.height() - margin {
-        for x in margin..flow.width() - margin {
-            let f = flow.get(x, y);
-            let t = truth(x as f32, y as f32);
-            s += ((f[0] - t[0]).powi(2) + (f[1] - t[1]).powi(2)).sqrt();
+        for x in xs.clone() {
+            let (f, t) = (flow.get(x, y), truth(x as f32, y as f32));
+            s += (f[0] - t[0]).hypot(f[1] - t[1]);
             n += 1;
         }
     }
@@ -170,43 +174,42 @@ fn a_prior_that_explains_the_edges_worse_than_the_global_search_is_replaced() {
     assert!(epe < 0.3, "EPE {epe}");
 }
 
-/// Mean end-point error over the pixels of columns `xs` (rows at least `margin` from the border).
-fn band_epe(flow: &FlowField, truth: impl Fn(f32, f32) -> [f32; 2], xs: std::ops::Range<usize>, margin: usize) -> f32 {
-    let (mut s, mut n) = (0.0, 0);
-    for y in margin..flow.height() - margin {
-        for x in xs.clone() {
-            let (f, t) = (flow.get(x, y), truth(x as f32, y as f32));
-            s += (f[0] - t[0]).hypot(f[1] - t[1]);
-            n += 1;
-        }
-    }
-    s / n as f32
-}
-
 #[test]
-fn a_guide_field_leads_each_half_to_its_own_large_displacement() {
-    // The halves move 80 px apart: no single start holds both, a guide a pixel or two off does.
+fn every_guide_is_offered_to_every_patch() {
+    // The halves move 80 px apart. The first guide, which seeds the coarsest level, is zero: only the
+    // second guide's displacement, a pixel or two off and offered to each patch, can lead both halves to
+    // their motion.
     let truth = |x: f32, _: f32| if x < 80.0 { [40.0, 0.0] } else { [-40.0, 3.0] };
     let source = render(160, 128, |x, y| [x, y]);
     let target = render(160, 128, |x, y| {
         let t = truth(x, y);
         [x + t[0], y + t[1]]
     });
-    let guide = FlowField::from_fn(160, 128, |x, y| {
+    let near = FlowField::from_fn(160, 128, |x, y| {
         let t = truth(x as f32, y as f32);
         [t[0] + 1.5, t[1] - 1.0]
     });
+    let zero = FlowField::new(160, 128, [0.0, 0.0]);
     let params = DisParams::default();
-    let guided = dense_flow_guided(&target, &source, &[&guide], &params);
-    let plain = dense_flow(&target, &source, None, &params);
+    let guided = dense_flow_guided(&target, &source, &[&zero, &near], &params);
+    let unguided = dense_flow_guided(&target, &source, &[&zero], &params);
     // Bands 20 px from the seam, where densification blends the two motions.
     for (half, xs) in [("left", 40..60), ("right", 100..120)] {
-        let g = band_epe(&guided, truth, xs, 12);
-        assert!(g < 0.3, "guided, {half} half: EPE {g}");
+        let epe = band_epe(&guided, truth, xs.clone(), 12);
+        assert!(epe < 0.3, "{half} half: EPE {epe}");
+        let lost = band_epe(&unguided, truth, xs, 12);
+        assert!(lost > 5.0, "{half} half found from a zero start alone (EPE {lost}): the case tests nothing");
     }
-    let worst_plain = [40..60, 100..120].map(|xs| band_epe(&plain, truth, xs, 12)).into_iter().fold(0.0, f32::max);
-    assert!(worst_plain > 5.0, "without the guide one half should be lost: EPE {worst_plain}");
-    let wrong_size = FlowField::new(80, 64, [0.0, 0.0]);
-    let refused = dense_flow_guided(&target, &source, &[&wrong_size], &params);
-    assert!(refused.data().iter().all(|f| *f == [0.0, 0.0]), "a guide of another size is not used");
+}
+
+#[test]
+fn guides_or_frames_of_another_size_give_a_zero_flow() {
+    let (a, b) = (render(64, 48, |x, y| [x, y]), render(64, 48, |x, y| [x + 2.0, y]));
+    let guide = FlowField::new(64, 48, [2.0, 0.0]);
+    let params = DisParams::default();
+    let zero = |f: &FlowField| (f.width(), f.height()) == (64, 48) && f.data().iter().all(|v| *v == [0.0, 0.0]);
+    assert!(zero(&dense_flow_guided(&b, &a, &[], &params)), "no guide");
+    assert!(zero(&dense_flow_guided(&b, &a, &[&FlowField::new(32, 24, [2.0, 0.0])], &params)), "small guide");
+    assert!(zero(&dense_flow_guided(&b, &render(32, 24, |x, y| [x, y]), &[&guide], &params)), "small source");
+    assert!(!zero(&dense_flow_guided(&b, &a, &[&guide], &params)), "a valid call moves");
 }
