@@ -108,7 +108,7 @@ async fn a_database_that_cannot_be_reached_is_unavailable_until_it_is_back() {
     let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
     let data = TestData::new(Backend::Postgres).await;
     let mut config = data.config();
-    config.storage.database_url = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
+    config.storage.database_url = through(&proxy, &data);
     assert_ne!(config.storage.database_url, data.database_url, "the proxy is in the path");
     let server = TestServer::start(config).await;
     server.create_site("lab").await;
@@ -144,7 +144,7 @@ async fn a_watch_hears_of_another_replicas_changes_and_of_those_its_lost_listene
     writer.create_site("lab").await;
     let proxy = common::CuttableProxy::start("127.0.0.1:5432").await;
     let mut config = data.config();
-    config.storage.database_url = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
+    config.storage.database_url = through(&proxy, &data);
     let watcher = TestServer::start(config).await;
     let response = watcher.client.get(watcher.url("/v1/sites/lab/changes/watch")).send().await.unwrap();
     let mut watch = common::SseReader::new(response);
@@ -214,14 +214,18 @@ async fn eventually<T, F: std::future::Future<Output = Option<T>>>(
     }
 }
 
+/// `data`'s PostgreSQL URL, pointed at `proxy` instead of the server.
+fn through(proxy: &common::CuttableProxy, data: &TestData) -> String {
+    data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string())
+}
+
 const SECONDS_10: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// A server on `data`'s PostgreSQL schema that reaches it through `proxy`, in plain text so that the proxy
 /// can tell its listening connection from the others.
 async fn behind(proxy: &common::CuttableProxy, data: &TestData) -> TestServer {
     let mut config = data.config();
-    let through_proxy = data.database_url.replace("127.0.0.1:5432", &proxy.addr.to_string());
-    config.storage.database_url = format!("{through_proxy}&sslmode=disable");
+    config.storage.database_url = format!("{}&sslmode=disable", through(proxy, data));
     TestServer::start(config).await
 }
 

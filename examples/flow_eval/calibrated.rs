@@ -177,9 +177,9 @@ impl Geometry {
     }
 }
 
-/// DIS's matches `(live, reference)` where its uncertainty is below `max_uncertainty`, every `step`-th
-/// pixel in both directions.
-fn confident_matches(
+/// DIS's matches `(live, reference)`, in the simulator's pixel coordinates, where its uncertainty is below
+/// `max_uncertainty`, every `step`-th pixel in both directions (starting at `step / 2`).
+pub fn confident_matches(
     flow: &FlowField,
     unc: &GrayImage,
     step: usize,

@@ -240,17 +240,11 @@ fn oracle_prior(gt: &sim::Flow, changed: Option<&image::GrayImage>, w: usize) ->
 
 /// Homography from the confident correspondences (uncertainty < 0.3, every 8th pixel) of a first pass.
 fn refit_prior(al: &changedet::vision::uncertainty::Alignment) -> Option<Homography> {
-    let (w, h) = (al.flow.width(), al.flow.height());
-    let mut m = Vec::new();
-    for y in (4..h).step_by(8) {
-        for x in (4..w).step_by(8) {
-            if al.uncertainty.get(x, y) < 0.3 {
-                let f = al.flow.get(x, y);
-                let from = [x as f64, y as f64];
-                m.push(Correspondence { from, to: [from[0] + f64::from(f[0]), from[1] + f64::from(f[1])] });
-            }
-        }
-    }
+    let to_vision = |p: [f64; 2]| [p[0] - 0.5, p[1] - 0.5];
+    let m: Vec<Correspondence> = calibrated::confident_matches(&al.flow, &al.uncertainty, 8, 0.3)
+        .into_iter()
+        .map(|(from, to)| Correspondence { from: to_vision(from), to: to_vision(to) })
+        .collect();
     ransac_homography(&m, 3.0)
 }
 

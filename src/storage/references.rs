@@ -26,19 +26,31 @@ fn corrupt(what: &str, detail: impl std::fmt::Display) -> Error {
     Error::internal(anyhow::anyhow!("stored {what} is invalid: {detail}"))
 }
 
-fn reference_from_row(row: &AnyRow) -> Result<Reference> {
+/// A reference's place in the map (site, id, run, index, pose): what the pose index keeps of a row.
+fn place_from_row(row: &AnyRow) -> Result<(SiteId, Uuid, RunId, u64, Pose)> {
     let id: String = row.try_get("id")?;
     let site: String = row.try_get("site_id")?;
     let run: String = row.try_get("run_id")?;
+    Ok((
+        SiteId::parse(&site).map_err(|e| corrupt("site id", e))?,
+        Uuid::parse_str(&id).map_err(|e| corrupt("reference id", e))?,
+        RunId::parse(&run).map_err(|e| corrupt("run id", e))?,
+        column_u64(row, "frame_index")?,
+        Pose::new(row.try_get("x")?, row.try_get("y")?, row.try_get("yaw")?).map_err(|e| corrupt("pose", e))?,
+    ))
+}
+
+fn reference_from_row(row: &AnyRow) -> Result<Reference> {
+    let (site, id, run, index, pose) = place_from_row(row)?;
     let format: String = row.try_get("format")?;
     let dimension =
         |column: &str| -> Result<u32> { u32::try_from(column_u64(row, column)?).map_err(|e| corrupt(column, e)) };
     Ok(Reference {
-        id: Uuid::parse_str(&id).map_err(|e| corrupt("reference id", e))?,
-        site: SiteId::parse(&site).map_err(|e| corrupt("site id", e))?,
-        run: RunId::parse(&run).map_err(|e| corrupt("run id", e))?,
-        index: column_u64(row, "frame_index")?,
-        pose: Pose::new(row.try_get("x")?, row.try_get("y")?, row.try_get("yaw")?).map_err(|e| corrupt("pose", e))?,
+        id,
+        site,
+        run,
+        index,
+        pose,
         captured_at: from_micros(row.try_get("captured_at_us")?)?,
         width: dimension("width")?,
         height: dimension("height")?,
@@ -228,22 +240,6 @@ pub(super) async fn map_snapshot(pool: &sqlx::AnyPool) -> Result<MapSnapshot> {
         .collect::<Result<_>>()?;
     let rows =
         sqlx::query("SELECT id, site_id, run_id, frame_index, x, y, yaw FROM reference_images").fetch_all(pool).await?;
-    let references = rows
-        .iter()
-        .map(|row| {
-            let r = (
-                row.try_get::<String, _>("site_id")?,
-                row.try_get::<String, _>("id")?,
-                row.try_get::<String, _>("run_id")?,
-            );
-            Ok((
-                SiteId::parse(&r.0).map_err(|e| corrupt("site id", e))?,
-                Uuid::parse_str(&r.1).map_err(|e| corrupt("reference id", e))?,
-                RunId::parse(&r.2).map_err(|e| corrupt("run id", e))?,
-                column_u64(row, "frame_index")?,
-                Pose::new(row.try_get("x")?, row.try_get("y")?, row.try_get("yaw")?).map_err(|e| corrupt("pose", e))?,
-            ))
-        })
-        .collect::<Result<_>>()?;
+    let references = rows.iter().map(place_from_row).collect::<Result<_>>()?;
     Ok(MapSnapshot { sites, references })
 }

@@ -146,14 +146,14 @@ fn level_flow(
     let (gx, gy) = sobel(target);
     let mut patches: Vec<_> = (0..xs.len() * ys.len())
         .into_par_iter()
-        .map(|i| {
+        .map_init(Vec::new, |starts, i| {
             let origin = (xs[i % xs.len()], ys[i / xs.len()]);
             let tpl = Template::new(target, &gx, &gy, origin, p, params.min_gradient);
             let c = tpl.centre();
-            let from_coarse = init.sample_clamped(c[0], c[1]);
-            let mut starts = vec![from_coarse];
-            candidates(c, &mut starts);
-            tpl.refine(source, &starts, params.iterations)
+            starts.clear();
+            starts.push(init.sample_clamped(c[0], c[1]));
+            candidates(c, starts);
+            tpl.refine(source, starts, params.iterations)
         })
         .collect();
     propagate(&mut patches, xs.len(), ys.len(), params.propagation_iterations);
@@ -237,16 +237,18 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
     }
     let pyramids = Pyramids::build(target, source, params);
     let prior = seed(&pyramids.target, &pyramids.source, prior, params);
-    let at_level = |l: usize| prior.as_ref().map(|hm| hm.scaled(0.5f64.powi(l as i32)));
+    // The prior in each level's pixels, scaled once per level rather than once per patch.
+    let at_level: Vec<Option<Homography>> =
+        (0..pyramids.target.len()).map(|l| prior.as_ref().map(|hm| hm.scaled(0.5f64.powi(l as i32)))).collect();
     pyramids.coarse_to_fine(
         params,
-        |l, lw, lh| match at_level(l) {
+        |l, lw, lh| match &at_level[l] {
             Some(hm) => {
-                FlowField::from_fn_par(lw, lh, |x, y| prior_flow(&hm, [x as f32, y as f32]).unwrap_or([0.0, 0.0]))
+                FlowField::from_fn_par(lw, lh, |x, y| prior_flow(hm, [x as f32, y as f32]).unwrap_or([0.0, 0.0]))
             }
             None => FlowField::new(lw, lh, [0.0, 0.0]),
         },
-        |l, c, out| out.extend(at_level(l).and_then(|hm| prior_flow(&hm, c))),
+        |l, c, out| out.extend(at_level[l].as_ref().and_then(|hm| prior_flow(hm, c))),
     )
 }
 
