@@ -8,7 +8,9 @@
 //! flow (both directions, with the descriptor homography prior) and uncertainty, the forward flow alone
 //! (all a detection needs unless it asks for the certainty product), warp, live descriptors, MNN alone
 //! (all 21 references in full; the 20 searched in windows, as stage 2 does) and MNN + RANSAC over the 21
-//! references, the change detector, post-processing.
+//! references, the change detector, post-processing; and the geometry refinement that a site with a camera
+//! adds to stage 1 (`vision::calibrated::align`, from the flow's first pass, with the poses given exactly:
+//! the pose search costs the same either way).
 
 use changedet::config::Config;
 use changedet::domain::StageSwitches;
@@ -20,6 +22,7 @@ use changedet::sim::render::{Lighting, render};
 use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
+use changedet::vision::calibrated::{self, CalibratedParams, PlanarPose};
 use changedet::vision::flow::{DisParams, dense_flow};
 use changedet::vision::mnn::{WindowedSearch, mutual_nearest_neighbours};
 use changedet::vision::regions::regions;
@@ -60,6 +63,7 @@ fn bench(c: &mut Criterion) {
         min_region_area: 16,
         matched: 10,
         attention: params,
+        views: None,
     };
     let prior = match_sequence(&live_grid, &grids[10..11], 0, &params)[0].as_ref().and_then(|m| m.homography);
     let (live_gray, ref_gray) = (live.to_gray(), references[10].to_gray());
@@ -76,6 +80,20 @@ fn bench(c: &mut Criterion) {
     });
     group.bench_function("flow_forward_only", |b| {
         b.iter(|| dense_flow(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default()))
+    });
+    let camera = Preset::Paper.config().camera().site_camera().for_frames(640, 480);
+    let planar = |p: Pose2| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
+    let poses = (planar(live_pose), planar(path.pose(at)));
+    group.bench_function("geometry_refinement", |b| {
+        b.iter_batched(
+            || alignment.clone(),
+            |first| {
+                let (dis, unc, calibrated) =
+                    (DisParams::default(), UncertaintyParams::default(), CalibratedParams::default());
+                calibrated::align(&camera, &live_gray, &ref_gray, first, poses, &dis, &unc, &calibrated)
+            },
+            BatchSize::LargeInput,
+        )
     });
     group.bench_function("warp", |b| b.iter(|| warp(&references[10], &alignment.flow)));
     group.bench_function("live_descriptors", |b| b.iter(|| descriptor.describe(&live).unwrap()));

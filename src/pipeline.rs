@@ -16,9 +16,10 @@
 use std::borrow::Borrow;
 use std::time::Instant;
 
-use crate::domain::{StageSwitches, StageTiming};
+use crate::domain::{Camera, Pose, StageSwitches, StageTiming};
 use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
+use crate::vision::calibrated::{self, CalibratedParams, PlanarPose};
 use crate::vision::flow::{DisParams, dense_flow};
 use crate::vision::regions::{Region, regions};
 use crate::vision::resize::{into_size, resize_nearest};
@@ -41,6 +42,28 @@ pub struct Settings {
     pub matched: usize,
     /// Stage 2's matching (`[attention]` of the configuration).
     pub attention: AttentionParams,
+    /// The site's camera and the two poses, when the site has a camera: stage 1 then refines DIS with the
+    /// two-view geometry ([`calibrated::align`]).
+    pub views: Option<Views>,
+}
+
+/// What stage 1 knows of the two views when the site's camera is known.
+#[derive(Debug, Clone, Copy)]
+pub struct Views {
+    /// The site's camera.
+    pub camera: Camera,
+    /// The live frame's SLAM pose.
+    pub live: Pose,
+    /// The matched reference's SLAM pose.
+    pub reference: Pose,
+}
+
+impl Views {
+    /// The live and reference poses in the vision module's terms.
+    fn poses(&self) -> (PlanarPose, PlanarPose) {
+        let planar = |p: Pose| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
+        (planar(self.live), planar(self.reference))
+    }
 }
 
 /// What stages 1–2 produce: the inputs of the change detector.
@@ -100,7 +123,8 @@ impl Timings {
 }
 
 /// Stages 1 and 2: live descriptors, matching against the sequence, the attention mask, alignment and warp.
-/// Alignment is DIS seeded with the matched reference's homography, or the learned `aligner` when given.
+/// Alignment is DIS seeded with the matched reference's homography, refined with the two-view geometry
+/// where the settings carry the camera ([`Views`]), or the learned `aligner` when given.
 pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     descriptor: &PatchDescriptor,
     aligner: Option<&Aligner>,
@@ -134,10 +158,27 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     let attention = combine(&live_grid, &matches, polarity);
     let (warped, uncertainty) = if settings.stages.warp {
         let wanted = settings.stages.uncertainty;
-        let (flow, uncertainty) = timings.time("alignment", || match aligner {
-            Some(model) => model.align(&live, &reference).map(|(flow, u)| (flow, wanted.then_some(u))),
-            None => {
-                let (dis, params) = (DisParams::default(), UncertaintyParams::default());
+        let (dis, params) = (DisParams::default(), UncertaintyParams::default());
+        let (flow, uncertainty) = match (aligner, &settings.views) {
+            (Some(model), _) => timings
+                .time("alignment", || model.align(&live, &reference).map(|(flow, u)| (flow, wanted.then_some(u))))?,
+            // With the camera known, DIS's pass ("alignment", both directions whatever the certainty
+            // product: the geometry is fitted where they agree) is refined with the two-view geometry.
+            (None, Some(views)) => {
+                let (gray, first) = timings.time("alignment", || {
+                    let gray = (live.to_gray(), reference.to_gray());
+                    let first = align(&gray.0, &gray.1, prior.as_ref(), &dis, &params);
+                    (gray, first)
+                });
+                let first = first.map_err(|e| e.to_string())?;
+                let refined = timings.time("geometry", || {
+                    let camera = views.camera.for_frames(w, h);
+                    let (poses, calibrated) = (views.poses(), CalibratedParams::default());
+                    calibrated::align(&camera, &gray.0, &gray.1, first, poses, &dis, &params, &calibrated).0
+                });
+                (refined.flow, wanted.then_some(refined.uncertainty))
+            }
+            (None, None) => timings.time("alignment", || {
                 let (live, reference) = (live.to_gray(), reference.to_gray());
                 if wanted {
                     let alignment = align(&live, &reference, prior.as_ref(), &dis, &params);
@@ -145,8 +186,8 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
                 } else {
                     Ok((dense_flow(&live, &reference, prior.as_ref(), &dis), None))
                 }
-            }
-        })?;
+            })?,
+        };
         // Black where the correspondence leaves the reference: `warp` leaves those pixels at zero.
         let warped = timings.time("warp", || warp(&reference, &flow)).map_err(|e| e.to_string())?;
         // A correspondence that leaves the reference is never reliable, whatever the aligner says (DIS
@@ -210,6 +251,7 @@ mod tests {
             min_region_area: 1,
             matched: 0,
             attention: AttentionParams::default(),
+            views: None,
         };
         let mut timings = Timings::default();
         let prepared = prepare(
@@ -255,6 +297,7 @@ mod tests {
                 min_region_area: 1,
                 matched: 0,
                 attention: AttentionParams::default(),
+                views: None,
             };
             let none: &[DescriptorGrid] = &[];
             prepare(descriptor, None, live.clone(), reference.clone(), none, &settings, &mut Timings::default())

@@ -187,6 +187,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         min_region_area: 1,
         matched: 0,
         attention: config.attention.params(),
+        views: None,
     };
     let mut frames = Vec::new();
     let mut unpaired = HashMap::new();

@@ -59,26 +59,39 @@ fn references_near_live() -> Vec<(String, FrameEntry)> {
 /// Registers [`references_near_live`].
 async fn register_references(server: &TestServer) {
     server.create_site(SITE).await;
+    register_references_in(server, SITE).await;
+}
+
+/// Registers [`references_near_live`] in an existing `site`.
+async fn register_references_in(server: &TestServer, site: &str) {
     for (run, f) in references_near_live() {
         let p = f.slam_pose;
         let meta = common::metadata(&run, f.index as u64, p.x, p.y, p.yaw);
-        let (status, body) = server.register(SITE, meta, file(&f.rgb)).await;
+        let (status, body) = server.register(site, meta, file(&f.rgb)).await;
         assert_eq!(status, 201, "{body}");
     }
 }
 
 async fn detect(server: &TestServer, frame: &FrameEntry, options: Value) -> (u16, Value) {
+    detect_in(server, SITE, frame, options).await
+}
+
+async fn detect_in(server: &TestServer, site: &str, frame: &FrameEntry, options: Value) -> (u16, Value) {
     let p = frame.slam_pose;
     let meta =
         json!({"pose": {"x": p.x, "y": p.y, "yaw": p.yaw}, "captured_at": "2026-12-12T10:00:00Z", "options": options});
-    detect_raw(server, meta.to_string(), file(&frame.rgb)).await
+    detect_raw_in(server, site, meta.to_string(), file(&frame.rgb)).await
 }
 
 async fn detect_raw(server: &TestServer, metadata: String, image: Vec<u8>) -> (u16, Value) {
+    detect_raw_in(server, SITE, metadata, image).await
+}
+
+async fn detect_raw_in(server: &TestServer, site: &str, metadata: String, image: Vec<u8>) -> (u16, Value) {
     let form = reqwest::multipart::Form::new()
         .part("metadata", reqwest::multipart::Part::text(metadata).mime_str("application/json").unwrap())
         .part("image", reqwest::multipart::Part::bytes(image).file_name("live"));
-    let r = server.client.post(server.url(&format!("/v1/sites/{SITE}/detect"))).multipart(form).send().await.unwrap();
+    let r = server.client.post(server.url(&format!("/v1/sites/{site}/detect"))).multipart(form).send().await.unwrap();
     (r.status().as_u16(), r.json().await.unwrap())
 }
 
@@ -645,6 +658,7 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
         sequence_half_length: Some(1),
         threshold: None,
         max_frames: None,
+        camera: false,
     };
     let first = args.clone();
     tokio::task::spawn_blocking(move || changedet::eval::run(&first)).await.unwrap().unwrap();
@@ -663,14 +677,72 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
     assert_eq!(report["options"]["sequence_half_length"], 1);
     let md = std::fs::read_to_string(out.path().join("check.md")).unwrap();
     assert!(md.contains(&format!("| {SITE} |")), "{md}");
-    assert!(md.contains("warp on, attention on, uncertainty product the model's, polarity the model's, T 1,"), "{md}");
+    assert!(
+        md.contains("warp on, attention on, camera off, uncertainty product the model's, polarity the model's, T 1,"),
+        "{md}"
+    );
     // A second run reuses the registered site.
     let (_, site) = server.get_json(&format!("/v1/sites/eval-{SITE}")).await;
     let registered = site["reference_count"].as_u64().unwrap();
-    tokio::task::spawn_blocking(move || changedet::eval::run(&args)).await.unwrap().unwrap();
+    tokio::task::spawn_blocking({
+        let again = args.clone();
+        move || changedet::eval::run(&again)
+    })
+    .await
+    .unwrap()
+    .unwrap();
     assert_eq!(
         server.get_json(&format!("/v1/sites/eval-{SITE}")).await.1["reference_count"].as_u64().unwrap(),
         registered
     );
+    // With the camera: its sites are created with the data set's camera, and a site made without one is
+    // not silently evaluated without it.
+    let with_camera = changedet::eval::EvalArgs { camera: true, max_frames: Some(1), ..args.clone() };
+    let refused = tokio::task::spawn_blocking(move || changedet::eval::run(&with_camera)).await.unwrap();
+    assert!(refused.unwrap_err().to_string().contains("exists without a camera"));
+    let with_camera =
+        changedet::eval::EvalArgs { camera: true, max_frames: Some(1), site_prefix: "eval-camera".into(), ..args };
+    tokio::task::spawn_blocking(move || changedet::eval::run(&with_camera)).await.unwrap().unwrap();
+    let (_, site) = server.get_json(&format!("/v1/sites/eval-camera-{SITE}")).await;
+    assert_eq!(site["camera"], serde_json::to_value(dataset().1.manifest.camera.site_camera()).unwrap());
+    let md = std::fs::read_to_string(out.path().join("check.md")).unwrap();
+    assert!(md.contains("camera on"), "{md}");
+    server.stop().await;
+}
+
+/// A site created with its robots' camera: stage 1 refines DIS with the two-view geometry (its own
+/// "geometry" timing), the new objects are still found, and the option switches it off per request. A site
+/// without a camera refuses a request that insists on one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_site_with_a_camera_refines_stage_one_with_the_geometry() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    let camera = serde_json::to_value(dataset().1.manifest.camera.site_camera()).unwrap();
+    let (status, site) = server.post_json("/v1/sites", json!({"id": "with-camera", "camera": camera})).await;
+    assert_eq!(status, 201, "{site}");
+    register_references_in(&server, "with-camera").await;
+    let live = runs(RunKind::Live);
+    let mut ious = Vec::new();
+    for (_, frame) in &live {
+        let (status, body) = detect_in(&server, "with-camera", frame, json!({})).await;
+        assert_eq!(status, 201, "{body}");
+        let stages = stage_names(&body);
+        assert!(stages.iter().any(|s| s == "geometry"), "no geometry timing in {stages:?}");
+        let (iou, _) = iou(&png_field(&body, "mask_png"), &ground_truth(frame));
+        eprintln!("frame {} with the camera: IoU {iou:.3}", frame.index);
+        ious.push(iou);
+        let (status, body) = detect_in(&server, "with-camera", frame, json!({"camera": false})).await;
+        assert_eq!(status, 201, "{body}");
+        assert!(!stage_names(&body).iter().any(|s| s == "geometry"), "{:?}", stage_names(&body));
+    }
+    let mean_iou = ious.iter().sum::<f64>() / ious.len() as f64;
+    assert!(mean_iou >= 0.25, "mean IoU with the new objects {mean_iou:.3} (per frame {ious:?})");
+
+    server.create_site("no-camera").await;
+    register_references_in(&server, "no-camera").await;
+    let (status, body) = detect_in(&server, "no-camera", &live[0].1, json!({"camera": true})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains("options.camera: site no-camera has no camera"), "{body}");
     server.stop().await;
 }

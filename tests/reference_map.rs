@@ -36,7 +36,7 @@ async fn sites_are_created_listed_and_fetched(backend: Backend) {
     server.create_site("alpha").await;
     let mut grpc = server.grpc().await;
     let created = grpc
-        .create_site(pb::CreateSiteRequest { id: "beta".into(), name: "Beta floor".into() })
+        .create_site(pb::CreateSiteRequest { id: "beta".into(), name: "Beta floor".into(), camera: None })
         .await
         .unwrap()
         .into_inner();
@@ -261,6 +261,65 @@ async fn batch_items_beyond_the_limit_are_refused_not_stored(backend: Backend) {
     }
 }
 
+/// A robot camera as the API takes it (OpenCV / ROS convention).
+fn camera_json() -> serde_json::Value {
+    json!({"width": 640, "height": 480, "fx": 512.0, "fy": 511.25, "cx": 319.5, "cy": 239.5,
+           "height_m": 0.9, "pitch_rad": 0.2617993877991494})
+}
+
+async fn sites_keep_the_camera_they_were_created_with(backend: Backend) {
+    let data = TestData::new(backend).await;
+    let server = TestServer::start(data.config()).await;
+    let (status, created) = server.post_json("/v1/sites", json!({"id": "robots", "camera": camera_json()})).await;
+    assert_eq!(status, 201, "{created}");
+    assert_eq!(created["camera"], camera_json());
+    let (_, fetched) = server.get_json("/v1/sites/robots").await;
+    assert_eq!(fetched["camera"], camera_json(), "every value comes back as it was sent, to the last bit");
+    let mut grpc = server.grpc().await;
+    let via_grpc = grpc.get_site(pb::GetSiteRequest { site_id: "robots".into() }).await.unwrap().into_inner();
+    let camera = via_grpc.camera.expect("the camera is kept");
+    assert_eq!((camera.width, camera.fy, camera.pitch_rad), (640, 511.25, 0.2617993877991494));
+    let made = grpc
+        .create_site(pb::CreateSiteRequest { id: "grpc-robots".into(), name: String::new(), camera: Some(camera) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(made.camera, Some(camera));
+    let (_, over_http) = server.get_json("/v1/sites/grpc-robots").await;
+    assert_eq!(over_http["camera"], camera_json());
+    // A site without a camera says nothing of one.
+    server.create_site("plain").await;
+    let (_, plain) = server.get_json("/v1/sites/plain").await;
+    assert!(plain.get("camera").is_none(), "{plain}");
+    assert_eq!(grpc.get_site(pb::GetSiteRequest { site_id: "plain".into() }).await.unwrap().into_inner().camera, None);
+
+    // A camera out of range is refused by field on both protocols, and no site is stored.
+    let mut bad = camera_json();
+    bad["fx"] = json!(-512.0);
+    let (status, body) = server.post_json("/v1/sites", json!({"id": "bad", "camera": bad})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("camera.fx: must be in (0, 64000] pixels, got -512"));
+    let unset = pb::Camera { width: 640, height: 480, ..Default::default() };
+    let refused = grpc
+        .create_site(pb::CreateSiteRequest { id: "bad".into(), name: String::new(), camera: Some(unset) })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+    assert!(refused.message().contains("camera.fx"), "{refused:?}");
+    // A camera missing a field, or with one the API does not know, is a malformed body.
+    let mut missing = camera_json();
+    missing.as_object_mut().unwrap().remove("pitch_rad");
+    let mut extra = camera_json();
+    extra["k1"] = json!(0.1);
+    for (camera, says) in [(missing, "missing field `pitch_rad`"), (extra, "unknown field `k1`")] {
+        let (status, body) = server.post_json("/v1/sites", json!({"id": "bad", "camera": camera})).await;
+        assert_eq!(status, 400, "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains(says), "{body}");
+    }
+    let (status, _) = server.get_json("/v1/sites/bad").await;
+    assert_eq!(status, 404, "a refused site is not stored");
+}
+
 async fn site_names_are_limited_in_length_and_free_of_control_characters(backend: Backend) {
     let data = TestData::new(backend).await;
     let server = TestServer::start(data.config()).await;
@@ -279,7 +338,7 @@ async fn site_names_are_limited_in_length_and_free_of_control_characters(backend
         let refused = server
             .grpc()
             .await
-            .create_site(pb::CreateSiteRequest { id: id.into(), name: name.into() })
+            .create_site(pb::CreateSiteRequest { id: id.into(), name: name.into(), camera: None })
             .await
             .unwrap_err();
         assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
@@ -373,7 +432,9 @@ async fn grpc_calls_are_counted_by_method_and_code(server: &TestServer, channel:
     let mut grpc = server.grpc().await;
     let missing = grpc.get_site(pb::GetSiteRequest { site_id: "absent".into() }).await.unwrap_err();
     assert_eq!(missing.code(), tonic::Code::NotFound);
-    grpc.create_site(pb::CreateSiteRequest { id: "metered".into(), name: "Metered".into() }).await.unwrap();
+    grpc.create_site(pb::CreateSiteRequest { id: "metered".into(), name: "Metered".into(), camera: None })
+        .await
+        .unwrap();
     let item = pb::RegisterReferenceRequest {
         site_id: "metered".into(),
         run_id: "a".into(),
@@ -454,6 +515,7 @@ async fn reflection_v1_lists_the_services(backend: Backend) {
 on_both_backends!(
     reflection_v1_lists_the_services,
     sites_are_created_listed_and_fetched,
+    sites_keep_the_camera_they_were_created_with,
     references_are_listed_queried_fetched_and_deleted,
     pairing_returns_the_sequence_on_both_protocols,
     batches_report_each_item,

@@ -14,7 +14,7 @@
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim --prior descriptors --calibrated slam|true [--passes 3] [--pose-prior 0.02] [--floor 0|1]
 //! ```
 //!
-//! `--calibrated` evaluates the candidate stage 1 of `calibrated.rs`, which knows the dataset's camera
+//! `--calibrated` evaluates the stage 1 of `vision::calibrated`, which knows the dataset's camera
 //! (intrinsics and mounting): `slam` from the SLAM poses as the service would, `true` from the simulator's
 //! true poses (a bound). Each pair then also reports how far the true flow lies from the epipolar lines of
 //! the geometry used.
@@ -33,13 +33,11 @@
 //! uses, the homography that RANSAC verifies on the patch-descriptor matches of the pair (stage 2's
 //! `match_reference`); `oracle` is a bound for comparison, the homography fitted to the ground-truth flow.
 
-mod calibrated;
-
-use calibrated::{CalibratedParams, Poses};
 use changedet::domain::Pose;
 use changedet::index::{PairingParams, SiteMap};
 use changedet::preprocess::{ReferenceFrames, index_references};
 use changedet::sim::{self, Camera, Dataset, Domain, DomainEntry, FrameEntry, Pose2, Preset, RunKind};
+use changedet::vision::calibrated::{self, CalibratedParams, PlanarPose};
 use changedet::vision::flow::DisParams;
 use changedet::vision::ransac::{Correspondence, Homography};
 use changedet::vision::uncertainty::{UncertaintyParams, align};
@@ -49,6 +47,15 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 type Res<T> = Result<T, Box<dyn Error + Send + Sync>>;
+
+/// Where `--calibrated` takes its poses from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Poses {
+    /// The SLAM poses, corrected on the matches: what the service has.
+    Slam,
+    /// The simulator's true poses, taken as exact: a bound, what a perfect pose estimate would give.
+    True,
+}
 
 /// Where the homography prior comes from (SLAM poses and the camera mounting only; never from depth).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -240,10 +247,9 @@ fn oracle_prior(gt: &sim::Flow, changed: Option<&image::GrayImage>, w: usize) ->
 
 /// Homography from the confident correspondences (uncertainty < 0.3, every 8th pixel) of a first pass.
 fn refit_prior(al: &changedet::vision::uncertainty::Alignment) -> Option<Homography> {
-    let to_vision = |p: [f64; 2]| [p[0] - 0.5, p[1] - 0.5];
     let m: Vec<Correspondence> = calibrated::confident_matches(&al.flow, &al.uncertainty, 8, 0.3)
         .into_iter()
-        .map(|(from, to)| Correspondence { from: to_vision(from), to: to_vision(to) })
+        .map(|(from, to)| Correspondence { from, to })
         .collect();
     ransac_homography(&m, 3.0)
 }
@@ -337,6 +343,7 @@ fn main() -> Res<()> {
     };
     let camera = ds.manifest.camera;
     let (w, h) = (camera.intrinsics.width as usize, camera.intrinsics.height as usize);
+    let vision_camera = camera.site_camera().for_frames(w, h);
     let (mut all_epe, mut all_unc, mut all_textured) = (Vec::new(), Vec::new(), Vec::new());
     let mut secs = Vec::new();
     println!("params: {:?}, prior: {:?}\n{:?}", a.dis, a.prior, a.unc);
@@ -374,17 +381,20 @@ fn main() -> Res<()> {
             };
             let mut geometry = None;
             if let Some(poses) = a.calibrated {
+                let planar = |p: Pose2| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
+                let (pair, exact_poses) = match poses {
+                    Poses::Slam => ((planar(live.slam_pose), planar(reference.slam_pose)), false),
+                    Poses::True => ((planar(live.pose), planar(reference.pose)), true),
+                };
                 let (calibrated, used) = calibrated::align(
-                    &camera,
+                    &vision_camera,
                     &lg,
                     &rg,
                     al,
-                    (live.slam_pose, reference.slam_pose),
-                    (live.pose, reference.pose),
-                    poses,
+                    pair,
                     &a.dis,
                     &a.unc,
-                    &a.calibrated_params,
+                    &CalibratedParams { exact_poses, ..a.calibrated_params },
                 );
                 (al, geometry) = (calibrated, Some(used));
             }
@@ -394,7 +404,7 @@ fn main() -> Res<()> {
                     .step_by(7)
                     .filter(|&i| gt.valid[i])
                     .map(|i| {
-                        let (x, f) = ([(i % w) as f64 + 0.5, (i / w) as f64 + 0.5], gt.flow[i]);
+                        let (x, f) = ([(i % w) as f64, (i / w) as f64], gt.flow[i]);
                         g.epipolar_distance(x, [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])]) as f32
                     })
                     .collect();

@@ -4,11 +4,13 @@
 //! transport or database types, so that the HTTP and gRPC adapters, storage and
 //! the pose index all speak the same language and validate input the same way.
 
+mod camera;
 mod detection;
 mod ids;
 mod pose;
 mod reference;
 
+pub use camera::{Camera, MAX_CAMERA_HEIGHT_M, MAX_CAMERA_PITCH_RAD, MAX_CAMERA_SIDE_PX, MAX_FOCAL_PER_SIDE};
 pub use detection::{Detection, ModelVersion, PairedFrame, StageSwitches, StageTiming};
 pub use ids::{RunId, SiteId};
 pub use pose::{MAX_COORDINATE_M, Pose, angle_difference, normalize_yaw};

@@ -3,7 +3,7 @@
 use chrono::{DateTime, Utc};
 use uuid::Uuid;
 
-use super::{Pose, RunId, SiteId};
+use super::{Camera, Pose, RunId, SiteId};
 
 /// Server-assigned identifier of a reference.
 pub type ReferenceId = Uuid;
@@ -19,6 +19,8 @@ pub struct Site {
     pub created_at: DateTime<Utc>,
     /// How many references the site holds now.
     pub reference_count: u64,
+    /// The robots' camera, when the site was told it: stage 1 then uses the two-view geometry.
+    pub camera: Option<Camera>,
 }
 
 /// One traversal of a site: references ordered by their index.

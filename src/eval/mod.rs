@@ -25,9 +25,9 @@ use tonic::transport::Channel;
 
 pub use metrics::Counts;
 
-use crate::grpc::pb;
 use crate::grpc::pb::change_detection_client::ChangeDetectionClient;
 use crate::grpc::pb::reference_map_client::ReferenceMapClient;
+use crate::grpc::{convert, pb};
 use crate::sim::{Dataset, Domain, DomainEntry, FrameEntry, RunKind};
 
 /// References per registration stream (below the server's default `limits.max_batch_items`).
@@ -75,6 +75,10 @@ pub struct EvalArgs {
     /// Evaluate at most this many live frames per domain (evenly spaced), for quick checks.
     #[arg(long)]
     pub max_frames: Option<usize>,
+    /// Create each site with the data set's camera, so that stage 1 uses the two-view geometry (a site
+    /// that already exists must have been created the same way: use another `--site-prefix`).
+    #[arg(long)]
+    pub camera: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -107,6 +111,7 @@ struct DomainScore {
 struct ReportOptions {
     warp: bool,
     attention: bool,
+    camera: bool,
     uncertainty: Option<bool>,
     polarity: Option<String>,
     sequence_half_length: Option<u32>,
@@ -119,6 +124,7 @@ impl ReportOptions {
         Self {
             warp: !args.no_warp,
             attention: !args.no_attention,
+            camera: args.camera,
             uncertainty: args.uncertainty,
             polarity: args.polarity.clone(),
             sequence_half_length: args.sequence_half_length,
@@ -135,9 +141,10 @@ impl std::fmt::Display for ReportOptions {
         let uncertainty = self.uncertainty.map(|u| on(u).to_owned());
         write!(
             f,
-            "warp {}, attention {}, uncertainty product {}, polarity {}, T {}, threshold {}, frames per domain {}",
+            "warp {}, attention {}, camera {}, uncertainty product {}, polarity {}, T {}, threshold {}, frames per domain {}",
             on(self.warp),
             on(self.attention),
+            on(self.camera),
             or_default(uncertainty, "the model's"),
             or_default(self.polarity.clone(), "the model's"),
             or_default(self.sequence_half_length.map(|t| t.to_string()), "the server's"),
@@ -170,6 +177,9 @@ fn options(args: &EvalArgs) -> pb::DetectOptions {
         uncertainty: args.uncertainty,
         polarity: args.polarity.clone(),
         threshold: args.threshold,
+        // Said either way: a site created with a camera is then evaluated without it on request, and one
+        // created without is refused rather than silently evaluated without.
+        camera: Some(args.camera),
         ..Default::default()
     }
 }
@@ -178,19 +188,30 @@ fn pose(f: &FrameEntry) -> Option<pb::Pose> {
     Some(pb::Pose { x: f.slam_pose.x, y: f.slam_pose.y, yaw: f.slam_pose.yaw })
 }
 
-async fn register(map: &mut ReferenceMapClient<Channel>, site: &str, entry: &DomainEntry, ds: &Dataset) -> Result<()> {
+async fn register(
+    map: &mut ReferenceMapClient<Channel>,
+    site: &str,
+    entry: &DomainEntry,
+    ds: &Dataset,
+    with_camera: bool,
+) -> Result<()> {
     let frames: Vec<(&str, &FrameEntry)> = entry
         .runs
         .iter()
         .filter(|r| r.kind == RunKind::Reference)
         .flat_map(|r| r.frames.iter().map(move |f| (r.id.as_str(), f)))
         .collect();
-    match map.create_site(pb::CreateSiteRequest { id: site.into(), name: site.into() }).await {
+    let camera = with_camera.then(|| convert::camera_message(ds.manifest.camera.site_camera()));
+    match map.create_site(pb::CreateSiteRequest { id: site.into(), name: site.into(), camera }).await {
         Ok(_) => {}
         Err(s) if s.code() == tonic::Code::AlreadyExists => {}
         Err(s) => bail!("creating site {site}: {s}"),
     }
-    let existing = map.get_site(pb::GetSiteRequest { site_id: site.into() }).await?.into_inner().reference_count;
+    let stored = map.get_site(pb::GetSiteRequest { site_id: site.into() }).await?.into_inner();
+    if with_camera && stored.camera.is_none() {
+        bail!("site {site} exists without a camera: evaluate with the camera under another --site-prefix");
+    }
+    let existing = stored.reference_count;
     if existing as usize >= frames.len() {
         eprintln!("eval: site {site} already holds {existing} references");
         return Ok(());
@@ -300,7 +321,7 @@ async fn evaluate(args: &EvalArgs) -> Result<()> {
     for domain in &domains {
         let entry = ds.domain(*domain).with_context(|| format!("the data set has no domain {}", domain.name()))?;
         let site = format!("{}-{}", args.site_prefix, domain.name());
-        register(&mut map, &site, entry, &ds).await?;
+        register(&mut map, &site, entry, &ds, args.camera).await?;
         let mut live: Vec<(&str, &FrameEntry)> = entry
             .runs
             .iter()

@@ -1,7 +1,7 @@
 //! Conversions between protocol messages and domain or service types.
 
 use super::pb;
-use crate::domain::{Reference, Run, Site};
+use crate::domain::{Camera, Reference, Run, Site};
 use crate::error::Error;
 use crate::service::{ItemOutcome, PairedReference, PairingOverrides, RegisterInput};
 
@@ -21,6 +21,34 @@ pub fn site(s: Site) -> pb::Site {
         name: s.name,
         created_at: s.created_at.to_rfc3339(),
         reference_count: s.reference_count,
+        camera: s.camera.map(camera_message),
+    }
+}
+
+pub fn camera_message(c: Camera) -> pb::Camera {
+    pb::Camera {
+        width: c.width,
+        height: c.height,
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        height_m: c.height_m,
+        pitch_rad: c.pitch_rad,
+    }
+}
+
+/// A camera as the client sent it; [`crate::service::Service::create_site`] validates it.
+pub fn camera(c: pb::Camera) -> Camera {
+    Camera {
+        width: c.width,
+        height: c.height,
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        height_m: c.height_m,
+        pitch_rad: c.pitch_rad,
     }
 }
 

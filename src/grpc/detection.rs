@@ -51,6 +51,7 @@ fn detect_input(m: pb::DetectRequest) -> Result<(String, DetectInput), Error> {
         pairing: convert::pairing_overrides(o.pairing),
         warp: o.warp,
         attention: o.attention,
+        camera: o.camera,
         uncertainty: o.uncertainty,
         polarity,
         threshold: o.threshold,

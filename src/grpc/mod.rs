@@ -2,7 +2,7 @@
 //! same use cases as HTTP, plus `grpc.health.v1` and reflection (v1 and
 //! v1alpha, so `grpcurl` works without the proto files).
 
-mod convert;
+pub(crate) mod convert;
 mod detection;
 mod metrics;
 mod reference_map;

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::domain::{Pose, Reference, Run, Site};
+use crate::domain::{Camera, Pose, Reference, Run, Site};
 use crate::service::{BatchOutcome, NearbyReference, PairedReference, PairingOutcome, PairingOverrides};
 
 use super::error::ErrorDetail;
@@ -19,6 +19,9 @@ pub struct SiteDto {
     pub created_at: String,
     /// References in the site.
     pub reference_count: u64,
+    /// The robots' camera, when the site was created with one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<Camera>,
 }
 
 impl From<Site> for SiteDto {
@@ -28,6 +31,7 @@ impl From<Site> for SiteDto {
             name: s.name,
             created_at: s.created_at.to_rfc3339(),
             reference_count: s.reference_count,
+            camera: s.camera,
         }
     }
 }
@@ -41,6 +45,10 @@ pub struct CreateSiteDto {
     /// Human-readable name (defaults to the id).
     #[serde(default)]
     pub name: String,
+    /// The robots' camera (intrinsics in the OpenCV / ROS convention, and mounting); stage 1 then uses
+    /// the two-view geometry. Optional; it cannot be changed later.
+    #[serde(default)]
+    pub camera: Option<Camera>,
 }
 
 /// A list of sites.

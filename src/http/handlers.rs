@@ -23,7 +23,7 @@ pub async fn create_site(
     State(app): State<AppState>,
     ApiJson(body): ApiJson<CreateSiteDto>,
 ) -> Result<(StatusCode, Json<SiteDto>)> {
-    let site = app.service.create_site(&Caller::anonymous(), &body.id, &body.name).await?;
+    let site = app.service.create_site(&Caller::anonymous(), &body.id, &body.name, body.camera).await?;
     Ok((StatusCode::CREATED, Json(site.into())))
 }
 

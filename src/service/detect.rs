@@ -13,7 +13,7 @@ use super::references::{parse_pose, parse_time};
 use super::{Caller, PairingOverrides, Service, decode_image};
 use crate::domain::{Detection, Invalid, ModelVersion, PairedFrame, SiteId, StageSwitches};
 use crate::error::{Error, Result};
-use crate::pipeline::{Settings, Timings, detect, prepare};
+use crate::pipeline::{Settings, Timings, Views, detect, prepare};
 use crate::vision::DescriptorGrid;
 use crate::vision::attention::Polarity;
 
@@ -33,6 +33,9 @@ pub struct DetectOptions {
     pub warp: Option<bool>,
     /// Stage 2 (attention mask); default on.
     pub attention: Option<bool>,
+    /// Stage 1's use of the site's camera (the two-view geometry of the two poses); default: on where the
+    /// site has a camera. `true` for a site without one is `invalid_argument`.
+    pub camera: Option<bool>,
     /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
     /// chosen on its validation data; on when the model does not say).
     pub uncertainty: Option<bool>,
@@ -144,6 +147,15 @@ impl Service {
         let pairing_start = Instant::now();
         let live_pose = parse_pose(input.pose)?;
         let paired = self.pair(caller, site, input.pose, &options.pairing).await?;
+        let camera = match (options.camera, self.inner.storage.db.site_camera(&site_id).await?) {
+            (Some(false), _) => None,
+            (_, Some(camera)) => Some(camera),
+            (Some(true), None) => {
+                let why = format!("site {site_id} has no camera; create the site with one to use it");
+                return Err(Invalid::new("options.camera", why).into());
+            }
+            (None, None) => None,
+        };
         timings.since("pairing", pairing_start);
 
         let load_start = Instant::now();
@@ -176,6 +188,7 @@ impl Service {
             min_region_area: options.min_region_area_px.unwrap_or(DEFAULT_MIN_REGION_AREA) as usize,
             matched,
             attention: self.inner.attention,
+            views: camera.map(|camera| Views { camera, live: live_pose, reference: paired.matched.reference.pose }),
         };
         let limits = self.inner.limits.clone();
         let image = input.image.clone();

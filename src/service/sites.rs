@@ -1,15 +1,16 @@
 //! Use cases on sites.
 
 use super::{Caller, Service};
-use crate::domain::{Invalid, Site, SiteId};
+use crate::domain::{Camera, Invalid, Site, SiteId};
 use crate::error::{Error, Result};
 
 const MAX_SITE_NAME_LEN: usize = 200;
 
 impl Service {
-    /// Creates a site.
-    pub async fn create_site(&self, caller: &Caller, id: &str, name: &str) -> Result<Site> {
+    /// Creates a site, with its robots' camera when given (checked: [`Camera::validate`]).
+    pub async fn create_site(&self, caller: &Caller, id: &str, name: &str, camera: Option<Camera>) -> Result<Site> {
         let id = SiteId::parse(id)?;
+        let camera = camera.map(Camera::validate).transpose()?;
         let name = name.trim();
         if name.chars().count() > MAX_SITE_NAME_LEN {
             return Err(Invalid::new("name", format!("must be at most {MAX_SITE_NAME_LEN} characters")).into());
@@ -25,9 +26,10 @@ impl Service {
             id,
             created_at: crate::domain::now(),
             reference_count: 0,
+            camera,
         };
         self.inner.storage.db.insert_site(&site).await?;
-        tracing::info!(caller = %caller.identity, site = %site.id, "site created");
+        tracing::info!(caller = %caller.identity, site = %site.id, camera = site.camera.is_some(), "site created");
         Ok(site)
     }
 

@@ -72,6 +72,22 @@ pub struct CameraFrame {
 }
 
 impl Camera {
+    /// This camera as a site is told it: the principal point in the OpenCV / ROS convention, pixel centres
+    /// at integers (here at `i + 0.5`).
+    pub fn site_camera(&self) -> crate::domain::Camera {
+        let i = self.intrinsics;
+        crate::domain::Camera {
+            width: i.width,
+            height: i.height,
+            fx: i.fx,
+            fy: i.fy,
+            cx: i.cx - 0.5,
+            cy: i.cy - 0.5,
+            height_m: self.height_m,
+            pitch_rad: self.pitch_rad,
+        }
+    }
+
     /// The 3D camera frame for a robot pose.
     pub fn frame(&self, pose: Pose2) -> CameraFrame {
         let (sy, cy) = pose.yaw.sin_cos();

@@ -6,10 +6,10 @@ use sqlx::any::AnyRow;
 
 use super::database::{Database, is_unique_violation};
 use super::map_feed::MapEdit;
-use crate::domain::{Site, SiteId};
+use crate::domain::{Camera, Site, SiteId};
 use crate::error::{Error, Result};
 
-const SELECT_SITES: &str = "SELECT s.id, s.name, s.created_at_us, \
+const SELECT_SITES: &str = "SELECT s.id, s.name, s.created_at_us, s.camera, \
      (SELECT COUNT(*) FROM reference_images r WHERE r.site_id = s.id) AS reference_count \
      FROM sites s";
 
@@ -33,7 +33,13 @@ fn site_from_row(row: &AnyRow) -> Result<Site> {
         name: row.try_get("name")?,
         created_at: from_micros(row.try_get("created_at_us")?)?,
         reference_count: column_u64(row, "reference_count")?,
+        camera: camera_from_column(row.try_get("camera")?)?,
     })
+}
+
+fn camera_from_column(json: Option<String>) -> Result<Option<Camera>> {
+    json.map(|j| serde_json::from_str(&j).map_err(|e| Error::internal(anyhow::anyhow!("stored camera: {e}"))))
+        .transpose()
 }
 
 impl Database {
@@ -41,10 +47,12 @@ impl Database {
     /// taken.
     pub async fn insert_site(&self, site: &Site) -> Result<()> {
         let mut tx = self.pool.begin().await?;
-        let inserted = sqlx::query("INSERT INTO sites (id, name, created_at_us) VALUES ($1, $2, $3)")
+        let camera = site.camera.map(|c| serde_json::to_string(&c)).transpose().map_err(Error::internal)?;
+        let inserted = sqlx::query("INSERT INTO sites (id, name, created_at_us, camera) VALUES ($1, $2, $3, $4)")
             .bind(site.id.as_str())
             .bind(&site.name)
             .bind(to_micros(site.created_at))
+            .bind(camera)
             .execute(&mut *tx)
             .await;
         match inserted {
@@ -62,6 +70,14 @@ impl Database {
             .fetch_optional(&self.pool)
             .await?;
         row.as_ref().map(site_from_row).transpose()
+    }
+
+    /// A site's camera: `Ok(None)` for a site without one or no such site (detection pairs first, and
+    /// pairing refuses an unknown site).
+    pub async fn site_camera(&self, id: &SiteId) -> Result<Option<Camera>> {
+        let row =
+            sqlx::query("SELECT camera FROM sites WHERE id = $1").bind(id.as_str()).fetch_optional(&self.pool).await?;
+        camera_from_column(row.map(|r| r.try_get("camera")).transpose()?.flatten())
     }
 
     /// Every site, ordered by id.

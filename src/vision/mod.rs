@@ -10,6 +10,7 @@
 //! it can be called from a blocking pool and tested in isolation.
 
 pub mod attention;
+pub mod calibrated;
 pub mod descriptors;
 mod error;
 pub mod filter;

@@ -1,0 +1,179 @@
+//! The two-view geometry of a live frame and its reference when the robot's camera is known.
+//!
+//! With pinhole intrinsics `K`, the camera's mounting (height above the floor, downward pitch) and the two
+//! SE(2) poses, a live pixel `x` at inverse depth `ρ` lands in the reference at `x' ~ K R K⁻¹ x + ρ K t`
+//! (plane plus parallax with a metric epipole). Everything is in the vision module's pixel coordinates,
+//! pixel centres at integers, which is also the OpenCV / ROS convention for the principal point.
+
+use nalgebra::{Matrix3, Vector3};
+
+/// A robot's camera at the size of the frames it is applied to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Camera {
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels (pixel centres at integers).
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+    /// Height of the optical centre above the floor, metres.
+    pub height_m: f64,
+    /// Downward pitch of the optical axis, radians (positive looks down); no roll.
+    pub pitch_rad: f64,
+}
+
+impl Camera {
+    /// The same camera for frames resized by `sx` across and `sy` down: the focal lengths scale, and the
+    /// principal point scales about the image's corner (`-0.5`, since pixel centres are at integers).
+    pub fn resized(&self, sx: f64, sy: f64) -> Self {
+        Self {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+            ..*self
+        }
+    }
+
+    fn intrinsic_matrix(&self) -> Matrix3<f64> {
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+
+    /// The camera's axes (rows: right, down, forward, the OpenCV axes) and its optical centre in the map
+    /// frame (z up): yaw turns about z, the pitch tilts the optical axis down, the centre is `height_m`
+    /// above the pose. The simulator renders with the same model (`sim::Camera::frame`; a test holds the
+    /// two together).
+    fn axes(&self, pose: PlanarPose) -> (Matrix3<f64>, Vector3<f64>) {
+        let (sy, cy) = pose.yaw.sin_cos();
+        let (sp, cp) = self.pitch_rad.sin_cos();
+        let forward = Vector3::new(cy * cp, sy * cp, -sp);
+        let right = Vector3::new(sy, -cy, 0.0);
+        let down = forward.cross(&right);
+        (
+            Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]),
+            Vector3::new(pose.x, pose.y, self.height_m),
+        )
+    }
+}
+
+/// A robot's pose in the map frame: metres, and yaw in radians counter-clockwise from +x.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlanarPose {
+    /// Metres along the map's x axis.
+    pub x: f64,
+    /// Metres along the map's y axis.
+    pub y: f64,
+    /// Heading, radians.
+    pub yaw: f64,
+}
+
+/// A match: a live pixel and where it lies in the reference.
+pub type Match = ([f64; 2], [f64; 2]);
+
+/// The two-view geometry from a live frame to its reference.
+#[derive(Debug, Clone, Copy)]
+pub struct Geometry {
+    /// `K R K⁻¹`: where a live pixel at infinite depth lands in the reference.
+    h_inf: Matrix3<f64>,
+    /// `K t`: the direction a live pixel moves in the reference per unit of inverse depth.
+    kt: Vector3<f64>,
+    /// `[K t]× K R K⁻¹`: a live pixel's epipolar line in the reference.
+    fundamental: Matrix3<f64>,
+    /// Inverse depth of the floor along a live pixel's ray is `max(0, floor · x̃)`.
+    floor: Vector3<f64>,
+}
+
+fn homogeneous(x: [f64; 2]) -> Vector3<f64> {
+    Vector3::new(x[0], x[1], 1.0)
+}
+
+impl Geometry {
+    /// Live pose → reference pose.
+    pub fn new(camera: &Camera, live: PlanarPose, reference: PlanarPose) -> Self {
+        let (r_live, o_live) = camera.axes(live);
+        let (r_ref, o_ref) = camera.axes(reference);
+        let k = camera.intrinsic_matrix();
+        let k_inv = k.try_inverse().unwrap_or_else(Matrix3::identity);
+        // The map's up axis in live camera coordinates; a ray `K⁻¹ x̃` meets the floor at depth
+        // `height / -(up · K⁻¹ x̃)`.
+        let up = r_live.column(2).into_owned();
+        let h_inf = k * r_ref * r_live.transpose() * k_inv;
+        let kt = k * (r_ref * (o_live - o_ref));
+        Self { h_inf, kt, fundamental: kt.cross_matrix() * h_inf, floor: -(k_inv.transpose() * up) / camera.height_m }
+    }
+
+    /// The same rotation with the baseline `factor` times as long (the epipolar lines do not change).
+    pub fn scaled(mut self, factor: f64) -> Self {
+        self.kt *= factor;
+        self
+    }
+
+    /// Distance of reference point `y` from live pixel `x`'s epipolar line, pixels. Without a baseline
+    /// there are no epipolar lines (every point would be on them): the distance is then from where `x`
+    /// lands at any depth, so that a pose search cannot slide onto the reference's own position for free.
+    pub fn epipolar_distance(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
+        let line = self.fundamental * homogeneous(x);
+        let norm = line[0].hypot(line[1]);
+        if norm > 1e-9 {
+            return line.dot(&homogeneous(y)).abs() / norm;
+        }
+        self.project(x, 0.0).map_or(f64::INFINITY, |p| (p[0] - y[0]).hypot(p[1] - y[1]))
+    }
+
+    /// The inverse depth that best explains the match `x → y` (least squares on the two projection
+    /// equations, cross-multiplied).
+    pub fn inverse_depth(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
+        let a = self.h_inf * homogeneous(x);
+        let (mut num, mut den) = (0.0, 0.0);
+        for i in 0..2 {
+            let m = self.kt[i] - y[i] * self.kt[2];
+            num += m * (y[i] * a[2] - a[i]);
+            den += m * m;
+        }
+        if den < 1e-12 { 0.0 } else { num / den }
+    }
+
+    /// Where live pixel `x` at inverse depth `rho` lands in the reference; `None` behind it.
+    pub fn project(&self, x: [f64; 2], rho: f64) -> Option<[f64; 2]> {
+        let p = self.h_inf * homogeneous(x) + self.kt * rho;
+        (p[2] > 1e-9).then(|| [p[0] / p[2], p[1] / p[2]])
+    }
+
+    /// Inverse depth of the floor along live pixel `x`'s ray; 0 above the horizon. Nothing visible is
+    /// farther than the floor, so this bounds every pixel's inverse depth from below.
+    pub fn floor_inverse_depth(&self, x: [f64; 2]) -> f64 {
+        self.floor.dot(&homogeneous(x)).max(0.0)
+    }
+
+    /// The factor on the baseline that puts the densest group of matches well below the horizon (and
+    /// within `max_epipolar_px` of their lines) on the floor: the mode of `ρ / ρ_floor` over [0.5, 2], in
+    /// logarithmic bins 1.4 % wide counted five at a time with weights 1, 2, 3, 2, 1 (about ±3 %, and a
+    /// lone full bin is its own peak); `None` where that peak holds fewer than 20 matches. The floor is taken to be the largest surface below the horizon; where objects
+    /// there outnumber it, the baseline is scaled onto them. The epipolar distance does not see the
+    /// baseline's length; the floor does.
+    pub fn floor_scale(&self, matches: &[Match], max_epipolar_px: f64) -> Option<f64> {
+        const BINS: usize = 101;
+        let mut hist = [0.0f64; BINS];
+        for &(x, y) in matches {
+            let floor = self.floor_inverse_depth(x);
+            if floor < 0.1 || self.epipolar_distance(x, y) > max_epipolar_px {
+                continue;
+            }
+            let ratio = self.inverse_depth(x, y) / floor;
+            if (0.5..2.0).contains(&ratio) {
+                let bin = ((ratio.log2() + 1.0) * 50.0).round() as usize;
+                hist[bin.min(BINS - 1)] += 1.0;
+            }
+        }
+        let smoothed = |i: usize| {
+            (i.saturating_sub(2)..=(i + 2).min(BINS - 1)).map(|j| hist[j] * (3.0 - i.abs_diff(j) as f64)).sum::<f64>()
+        };
+        let (bin, _) = (0..BINS).map(|i| (i, smoothed(i))).max_by(|a, b| a.1.total_cmp(&b.1))?;
+        let count: f64 = (bin.saturating_sub(2)..=(bin + 2).min(BINS - 1)).map(|j| hist[j]).sum();
+        // A match at ratio q has inverse depth q·ρ_floor under this baseline, so the floor's baseline is q
+        // times longer.
+        (count >= 20.0).then(|| 2f64.powf(bin as f64 / 50.0 - 1.0))
+    }
+}

@@ -1,0 +1,130 @@
+//! Stage 1 with the robot's camera known.
+//!
+//! Without the camera, stage 1 models the scene as one homography plus DIS ([`crate::vision::flow`]), and
+//! on the simulator that stops at a median end-point error of about 3.3 px: the scene is not a plane. With
+//! the camera (pinhole intrinsics and mounting) and the two SE(2) SLAM poses the whole two-view geometry
+//! is known up to the SLAM error, and every live pixel has one unknown left, its inverse depth
+//! ([`geometry`]). [`align`] takes the service's own first pass and:
+//!
+//! 1. corrects the live pose on DIS's confident matches ([`pose::refine_pose`]) and sets the baseline's
+//!    length from the floor ([`Geometry::floor_scale`]);
+//! 2. turns the confident matches into inverse depth and fills the rest of the frame
+//!    ([`fill::geometric_flow`]);
+//! 3. runs DIS again in both directions, guided by that geometric flow
+//!    ([`crate::vision::flow::dense_flow_guided`]), and repeats 1–2 on the new matches.
+//!
+//! The last geometric flow is the result. Measured in `docs/results.md` (nineteenth and twentieth
+//! sessions) with `examples/flow_eval --calibrated`.
+
+mod fill;
+pub mod geometry;
+mod pose;
+
+pub use geometry::{Camera, Geometry, Match, PlanarPose};
+pub use pose::{confident_matches, refine_pose};
+
+use crate::vision::GrayImage;
+use crate::vision::flow::{DisParams, dense_flow_guided};
+use crate::vision::uncertainty::{Alignment, UncertaintyParams, uncertainty};
+use fill::geometric_flow;
+
+/// Tuning of [`align`].
+#[derive(Debug, Clone, Copy)]
+pub struct CalibratedParams {
+    /// DIS passes in all (the first is the caller's); each later one is guided by the geometric flow.
+    pub passes: usize,
+    /// Weight of the SLAM-noise prior against the matches (0 = none); see [`refine_pose`].
+    pub pose_prior: f64,
+    /// Whether the floor bounds inverse depth from below and sets the baseline's length.
+    pub floor: bool,
+    /// Whether the poses are taken as exact (neither corrected nor scaled): for measuring the bound that
+    /// perfect poses give, as `flow_eval --calibrated true` does.
+    pub exact_poses: bool,
+    /// A match is used where DIS's uncertainty is below this.
+    pub max_uncertainty: f32,
+    /// ... and where it lies within this distance of its epipolar line, pixels.
+    pub max_epipolar_px: f64,
+}
+
+impl Default for CalibratedParams {
+    fn default() -> Self {
+        Self {
+            passes: 3,
+            pose_prior: 0.02,
+            floor: true,
+            exact_poses: false,
+            max_uncertainty: 0.3,
+            max_epipolar_px: 1.0,
+        }
+    }
+}
+
+/// The pose is fitted to DIS's confident matches on every `MATCH_STEP`-th pixel of every `MATCH_STEP`-th row.
+const MATCH_STEP: usize = 8;
+
+/// The geometry in both directions.
+struct Geometries {
+    forward: Geometry,
+    backward: Geometry,
+}
+
+impl Geometries {
+    /// From the SLAM poses `(live, reference)` and the alignment `al`: the live pose corrected and the
+    /// baseline scaled on its confident matches, unless the poses are exact.
+    fn new(camera: &Camera, poses: (PlanarPose, PlanarPose), al: &Alignment, params: &CalibratedParams) -> Self {
+        let (mut live, reference) = poses;
+        let mut scale = None;
+        if !params.exact_poses {
+            let matches = confident_matches(&al.flow, &al.uncertainty, MATCH_STEP, params.max_uncertainty);
+            live = refine_pose(camera, live, reference, &matches, params.pose_prior);
+            if params.floor {
+                scale = Geometry::new(camera, live, reference).floor_scale(&matches, params.max_epipolar_px);
+            }
+        }
+        let (forward, backward) = (Geometry::new(camera, live, reference), Geometry::new(camera, reference, live));
+        match scale {
+            Some(q) => Self { forward: forward.scaled(q), backward: backward.scaled(q) },
+            None => Self { forward, backward },
+        }
+    }
+}
+
+/// Stage 1 with the camera known, from the caller's first pass `first` (DIS with its prior, both
+/// directions). `poses` are the SLAM poses `(live, reference)`. Returns the alignment (the geometric flow,
+/// the last DIS pass's backward flow and uncertainty) and the live → reference geometry used.
+#[allow(clippy::too_many_arguments)]
+pub fn align(
+    camera: &Camera,
+    live: &GrayImage,
+    reference: &GrayImage,
+    first: Alignment,
+    poses: (PlanarPose, PlanarPose),
+    dis: &DisParams,
+    unc_params: &UncertaintyParams,
+    params: &CalibratedParams,
+) -> (Alignment, Geometry) {
+    let mut al = first;
+    let mut geo = Geometries::new(camera, poses, &al, params);
+    let mut guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
+    for _ in 1..params.passes {
+        let Ok(backward_unc) = uncertainty(reference, live, &al.backward, &al.flow, unc_params) else {
+            break;
+        };
+        let backward_guide = geometric_flow(reference, &al.backward, &backward_unc, &geo.backward, params);
+        let (flow, backward) = rayon::join(
+            || dense_flow_guided(live, reference, &[&guide], dis),
+            || dense_flow_guided(reference, live, &[&backward_guide], dis),
+        );
+        let Ok(forward_unc) = uncertainty(live, reference, &flow, &backward, unc_params) else {
+            break;
+        };
+        al = Alignment { flow, backward, uncertainty: forward_unc };
+        geo = Geometries::new(camera, poses, &al, params);
+        guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
+    }
+    al.flow = guide;
+    (al, geo.forward)
+}
+
+#[cfg(test)]
+mod tests;
