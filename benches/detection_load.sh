@@ -2,7 +2,9 @@
 # Detection under load over HTTP: renders a small office data set, starts the release server with the
 # shipped models on SQLite in a temporary directory, registers the references near the live frames and
 # sends REQUESTS detections at each concurrency (examples/detect_load.rs), then stops the server.
-#   bash benches/detection_load.sh [REQUESTS] [CONCURRENCY,...]
+# With --camera the site is created with the data set's camera (stage 1 then refines DIS with the
+# two-view geometry).
+#   bash benches/detection_load.sh [REQUESTS] [CONCURRENCY,...] [--camera]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 requests=${1:-40}
@@ -15,6 +17,6 @@ work=$(mktemp -d)
 source "$root/scripts/lib/release_server.sh"
 CHANGEDET__SERVER__REQUEST_TIMEOUT_S=120 start_release_server "$work/server"
 "$root/target/release/examples/detect_load" --url "http://$HTTP_ADDR" --data "$work/data" \
-  --requests "$requests" --concurrency "$levels"
+  --requests "$requests" --concurrency "$levels" "${@:3}"
 stop_release_server
 rm -rf "$work"

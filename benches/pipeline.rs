@@ -22,7 +22,7 @@ use changedet::sim::render::{Lighting, render};
 use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
-use changedet::vision::calibrated::{self, CalibratedParams, PlanarPose};
+use changedet::vision::calibrated::{self, CalibratedParams};
 use changedet::vision::flow::{DisParams, dense_flow};
 use changedet::vision::mnn::{WindowedSearch, mutual_nearest_neighbours};
 use changedet::vision::regions::regions;
@@ -82,15 +82,25 @@ fn bench(c: &mut Criterion) {
         b.iter(|| dense_flow(&live_gray, &ref_gray, prior.as_ref(), &DisParams::default()))
     });
     let camera = Preset::Paper.config().camera().site_camera().for_frames(640, 480);
-    let planar = |p: Pose2| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
-    let poses = (planar(live_pose), planar(path.pose(at)));
+    let poses = (live_pose.into(), path.pose(at).into());
     group.bench_function("geometry_refinement", |b| {
         b.iter_batched(
             || alignment.clone(),
             |first| {
                 let (dis, unc, calibrated) =
                     (DisParams::default(), UncertaintyParams::default(), CalibratedParams::default());
-                calibrated::align(&camera, &live_gray, &ref_gray, first, poses, &dis, &unc, &calibrated)
+                let with_uncertainty = detector.scoring().uncertainty_product;
+                calibrated::align(
+                    &camera,
+                    &live_gray,
+                    &ref_gray,
+                    first,
+                    poses,
+                    &dis,
+                    &unc,
+                    &calibrated,
+                    with_uncertainty,
+                )
             },
             BatchSize::LargeInput,
         )

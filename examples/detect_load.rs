@@ -3,7 +3,7 @@
 //! and reports, per concurrency, latency p50/p99, frames/s and the server's own stage timings (the
 //! share outside the two CNNs is what DESIGN §6's budget is about).
 //!
-//! `cargo run --release --example detect_load -- --url http://127.0.0.1:8080 --data DIR --requests 40`
+//! `cargo run --release --example detect_load -- --url http://127.0.0.1:8080 --data DIR --requests 40 [--camera]`
 //! (`benches/detection_load.sh` renders the data set and starts the server.)
 
 use std::collections::BTreeMap;
@@ -35,6 +35,9 @@ struct Args {
     /// References within this distance of a live frame are registered, metres.
     #[arg(long, default_value_t = 2.0)]
     near_m: f64,
+    /// Create the site with the data set's camera, so that stage 1 uses the two-view geometry.
+    #[arg(long)]
+    camera: bool,
 }
 
 /// Stages that run a CNN (the patch descriptor on the live frame, the change detector).
@@ -54,7 +57,11 @@ async fn register(client: &reqwest::Client, args: &Args, ds: &Dataset) -> anyhow
     let frames = |kind: RunKind| {
         domain.runs.iter().filter(move |r| r.kind == kind).flat_map(|r| r.frames.iter().map(move |f| (r, f)))
     };
-    let created = client.post(format!("{}/v1/sites", args.url)).json(&json!({"id": args.site})).send().await?.status();
+    let site = match args.camera {
+        true => json!({"id": args.site, "camera": ds.manifest.camera.site_camera()}),
+        false => json!({"id": args.site}),
+    };
+    let created = client.post(format!("{}/v1/sites", args.url)).json(&site).send().await?.status();
     anyhow::ensure!(created == 201 || created == 409, "creating the site: {created}");
     let live: Vec<_> = frames(RunKind::Live).collect();
     let mut registered = 0;

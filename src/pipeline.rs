@@ -19,7 +19,7 @@ use std::time::Instant;
 use crate::domain::{Camera, Pose, StageSwitches, StageTiming};
 use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
-use crate::vision::calibrated::{self, CalibratedParams, PlanarPose};
+use crate::vision::calibrated::{self, CalibratedParams};
 use crate::vision::flow::{DisParams, dense_flow};
 use crate::vision::regions::{Region, regions};
 use crate::vision::resize::{into_size, resize_nearest};
@@ -56,14 +56,6 @@ pub struct Views {
     pub live: Pose,
     /// The matched reference's SLAM pose.
     pub reference: Pose,
-}
-
-impl Views {
-    /// The live and reference poses in the vision module's terms.
-    fn poses(&self) -> (PlanarPose, PlanarPose) {
-        let planar = |p: Pose| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
-        (planar(self.live), planar(self.reference))
-    }
 }
 
 /// What stages 1–2 produce: the inputs of the change detector.
@@ -173,10 +165,11 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
                 let first = first.map_err(|e| e.to_string())?;
                 let refined = timings.time("geometry", || {
                     let camera = views.camera.for_frames(w, h);
-                    let (poses, calibrated) = (views.poses(), CalibratedParams::default());
-                    calibrated::align(&camera, &gray.0, &gray.1, first, poses, &dis, &params, &calibrated).0
+                    let (poses, calibrated) =
+                        ((views.live.into(), views.reference.into()), CalibratedParams::default());
+                    calibrated::align(&camera, &gray.0, &gray.1, first, poses, &dis, &params, &calibrated, wanted)
                 });
-                (refined.flow, wanted.then_some(refined.uncertainty))
+                (refined.flow, refined.uncertainty)
             }
             (None, None) => timings.time("alignment", || {
                 let (live, reference) = (live.to_gray(), reference.to_gray());

@@ -699,7 +699,7 @@ async fn eval_scores_every_live_frame_against_the_ground_truth() {
     // not silently evaluated without it.
     let with_camera = changedet::eval::EvalArgs { camera: true, max_frames: Some(1), ..args.clone() };
     let refused = tokio::task::spawn_blocking(move || changedet::eval::run(&with_camera)).await.unwrap();
-    assert!(refused.unwrap_err().to_string().contains("exists without a camera"));
+    assert!(refused.unwrap_err().to_string().contains("exists without the data set's camera"));
     let with_camera =
         changedet::eval::EvalArgs { camera: true, max_frames: Some(1), site_prefix: "eval-camera".into(), ..args };
     tokio::task::spawn_blocking(move || changedet::eval::run(&with_camera)).await.unwrap().unwrap();
@@ -724,17 +724,36 @@ async fn a_site_with_a_camera_refines_stage_one_with_the_geometry() {
     let live = runs(RunKind::Live);
     let mut ious = Vec::new();
     for (_, frame) in &live {
-        let (status, body) = detect_in(&server, "with-camera", frame, json!({})).await;
-        assert_eq!(status, 201, "{body}");
-        let stages = stage_names(&body);
+        let (status, with) = detect_in(&server, "with-camera", frame, json!({"return_probability": true})).await;
+        assert_eq!(status, 201, "{with}");
+        let stages = stage_names(&with);
         assert!(stages.iter().any(|s| s == "geometry"), "no geometry timing in {stages:?}");
-        let (iou, _) = iou(&png_field(&body, "mask_png"), &ground_truth(frame));
+        let (iou, _) = iou(&png_field(&with, "mask_png"), &ground_truth(frame));
         eprintln!("frame {} with the camera: IoU {iou:.3}", frame.index);
         ious.push(iou);
-        let (status, body) = detect_in(&server, "with-camera", frame, json!({"camera": false})).await;
-        assert_eq!(status, 201, "{body}");
-        assert!(!stage_names(&body).iter().any(|s| s == "geometry"), "{:?}", stage_names(&body));
+        let options = json!({"camera": false, "return_probability": true});
+        let (status, without) = detect_in(&server, "with-camera", frame, options).await;
+        assert_eq!(status, 201, "{without}");
+        assert!(!stage_names(&without).iter().any(|s| s == "geometry"), "{:?}", stage_names(&without));
+        // The refined warp is what the detector saw: its confidence differs from the plain warp's.
+        let (a, b) = (png_field(&with, "probability_png"), png_field(&without, "probability_png"));
+        let differing = a.pixels().zip(b.pixels()).filter(|(p, q)| p[0] != q[0]).count();
+        assert!(differing > 640 * 480 / 100, "only {differing} pixels of confidence differ with the camera");
     }
+    // Where the camera cannot be used, insisting on it is refused: stage 1 switched off, or a live frame
+    // that is not the camera's view (another aspect ratio: a crop).
+    let (status, body) = detect_in(&server, "with-camera", &live[0].1, json!({"camera": true, "warp": false})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("options.camera: needs stage 1"), "{body}");
+    let full = image::load_from_memory(&file(&live[0].1.rgb)).unwrap();
+    let mut crop = Vec::new();
+    full.crop_imm(0, 60, 640, 360).write_to(&mut std::io::Cursor::new(&mut crop), image::ImageFormat::Png).unwrap();
+    let p = live[0].1.slam_pose;
+    let meta = json!({"pose": {"x": p.x, "y": p.y, "yaw": p.yaw}, "captured_at": "2026-12-12T10:00:00Z"});
+    let (status, body) = detect_raw_in(&server, "with-camera", meta.to_string(), crop).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains("image: the live frame is 640x360, not the site camera's 640x480 view"), "{body}");
     let mean_iou = ious.iter().sum::<f64>() / ious.len() as f64;
     assert!(mean_iou >= 0.25, "mean IoU with the new objects {mean_iou:.3} (per frame {ious:?})");
 

@@ -278,7 +278,7 @@ async fn sites_keep_the_camera_they_were_created_with(backend: Backend) {
     let mut grpc = server.grpc().await;
     let via_grpc = grpc.get_site(pb::GetSiteRequest { site_id: "robots".into() }).await.unwrap().into_inner();
     let camera = via_grpc.camera.expect("the camera is kept");
-    assert_eq!((camera.width, camera.fy, camera.pitch_rad), (640, 511.25, 0.2617993877991494));
+    assert_eq!((camera.width, camera.fy, camera.pitch_rad), (Some(640), Some(511.25), Some(0.2617993877991494)));
     let made = grpc
         .create_site(pb::CreateSiteRequest { id: "grpc-robots".into(), name: String::new(), camera: Some(camera) })
         .await
@@ -298,14 +298,20 @@ async fn sites_keep_the_camera_they_were_created_with(backend: Backend) {
     bad["fx"] = json!(-512.0);
     let (status, body) = server.post_json("/v1/sites", json!({"id": "bad", "camera": bad})).await;
     assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
-    assert!(body["error"]["message"].as_str().unwrap().contains("camera.fx: must be in (0, 64000] pixels, got -512"));
-    let unset = pb::Camera { width: 640, height: 480, ..Default::default() };
-    let refused = grpc
-        .create_site(pb::CreateSiteRequest { id: "bad".into(), name: String::new(), camera: Some(unset) })
-        .await
-        .unwrap_err();
-    assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
-    assert!(refused.message().contains("camera.fx"), "{refused:?}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("camera.fx: must be in [64, 64000] pixels, got -512"));
+    // Over gRPC every field must be set: an unset cx would otherwise read as 0, a valid but wrong value.
+    for (unset, field) in [
+        (pb::Camera { cx: None, ..camera }, "camera.cx: is required"),
+        (pb::Camera { pitch_rad: None, ..camera }, "camera.pitch_rad: is required"),
+        (pb::Camera { fx: Some(-512.0), ..camera }, "camera.fx: must be in [64, 64000] pixels"),
+    ] {
+        let refused = grpc
+            .create_site(pb::CreateSiteRequest { id: "bad".into(), name: String::new(), camera: Some(unset) })
+            .await
+            .unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+        assert!(refused.message().contains(field), "{refused:?}");
+    }
     // A camera missing a field, or with one the API does not know, is a malformed body.
     let mut missing = camera_json();
     missing.as_object_mut().unwrap().remove("pitch_rad");

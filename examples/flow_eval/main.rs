@@ -37,7 +37,7 @@ use changedet::domain::Pose;
 use changedet::index::{PairingParams, SiteMap};
 use changedet::preprocess::{ReferenceFrames, index_references};
 use changedet::sim::{self, Camera, Dataset, Domain, DomainEntry, FrameEntry, Pose2, Preset, RunKind};
-use changedet::vision::calibrated::{self, CalibratedParams, PlanarPose};
+use changedet::vision::calibrated::{self, CalibratedParams};
 use changedet::vision::flow::DisParams;
 use changedet::vision::ransac::{Correspondence, Homography};
 use changedet::vision::uncertainty::{UncertaintyParams, align};
@@ -381,22 +381,17 @@ fn main() -> Res<()> {
             };
             let mut geometry = None;
             if let Some(poses) = a.calibrated {
-                let planar = |p: Pose2| PlanarPose { x: p.x, y: p.y, yaw: p.yaw };
                 let (pair, exact_poses) = match poses {
-                    Poses::Slam => ((planar(live.slam_pose), planar(reference.slam_pose)), false),
-                    Poses::True => ((planar(live.pose), planar(reference.pose)), true),
+                    Poses::Slam => ((live.slam_pose.into(), reference.slam_pose.into()), false),
+                    Poses::True => ((live.pose.into(), reference.pose.into()), true),
                 };
-                let (calibrated, used) = calibrated::align(
-                    &vision_camera,
-                    &lg,
-                    &rg,
-                    al,
-                    pair,
-                    &a.dis,
-                    &a.unc,
-                    &CalibratedParams { exact_poses, ..a.calibrated_params },
-                );
-                (al, geometry) = (calibrated, Some(used));
+                let params = CalibratedParams { exact_poses, ..a.calibrated_params };
+                let refined =
+                    calibrated::align(&vision_camera, &lg, &rg, al.clone(), pair, &a.dis, &a.unc, &params, true);
+                // The flow and uncertainty evaluated are the geometric ones (`al.backward` stays DIS's).
+                al.flow = refined.flow;
+                al.uncertainty = refined.uncertainty.ok_or("the geometric flows have no uncertainty")?;
+                geometry = Some(refined.geometry);
             }
             secs.push(t.elapsed().as_secs_f64());
             let epipolar = geometry.map_or(String::new(), |g| {

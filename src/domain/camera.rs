@@ -11,12 +11,20 @@ use super::Invalid;
 
 /// Largest `width` or `height` a camera may state, pixels.
 pub const MAX_CAMERA_SIDE_PX: u32 = 16_384;
+/// Smallest focal length, in multiples of the frame's side: below it the view is wider than about 160°,
+/// which no pinhole model describes.
+pub const MIN_FOCAL_PER_SIDE: f64 = 0.1;
 /// Largest focal length, in multiples of the frame's side: beyond it the view is a few degrees wide.
 pub const MAX_FOCAL_PER_SIDE: f64 = 100.0;
+/// Lowest mounting height, metres: a camera on the floor sees no floor to set the baseline's length by.
+pub const MIN_CAMERA_HEIGHT_M: f64 = 0.05;
 /// Largest mounting height, metres.
 pub const MAX_CAMERA_HEIGHT_M: f64 = 10.0;
 /// Largest |pitch|, radians: at ±π/2 the optical axis is vertical and the heading is lost.
 pub const MAX_CAMERA_PITCH_RAD: f64 = 1.5;
+
+/// Largest relative difference of aspect ratio between a frame and the camera it is said to come from.
+pub const ASPECT_TOLERANCE: f64 = 0.01;
 
 /// Pinhole intrinsics and mounting of the camera every robot of a site carries.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
@@ -52,25 +60,27 @@ impl Camera {
                 ));
             }
         }
-        let check = |name: &str, value: f64, low: f64, high: f64, open_low: bool, unit: &str| {
-            let below = if open_low { value <= low } else { value < low };
-            if !value.is_finite() || below || value > high {
-                let bracket = if open_low { "(" } else { "[" };
-                return Err(Invalid::new(
-                    field(name),
-                    format!("must be in {bracket}{low}, {high}] {unit}, got {value}"),
-                ));
+        let check = |name: &str, value: f64, low: f64, high: f64, unit: &str| {
+            if !value.is_finite() || value < low || value > high {
+                return Err(Invalid::new(field(name), format!("must be in [{low}, {high}] {unit}, got {value}")));
             }
             Ok(())
         };
         let (w, h) = (f64::from(self.width), f64::from(self.height));
-        check("fx", self.fx, 0.0, MAX_FOCAL_PER_SIDE * w, true, "pixels")?;
-        check("fy", self.fy, 0.0, MAX_FOCAL_PER_SIDE * h, true, "pixels")?;
-        check("cx", self.cx, -0.5, w - 0.5, false, "pixels")?;
-        check("cy", self.cy, -0.5, h - 0.5, false, "pixels")?;
-        check("height_m", self.height_m, 0.0, MAX_CAMERA_HEIGHT_M, true, "metres")?;
-        check("pitch_rad", self.pitch_rad, -MAX_CAMERA_PITCH_RAD, MAX_CAMERA_PITCH_RAD, false, "radians")?;
+        check("fx", self.fx, MIN_FOCAL_PER_SIDE * w, MAX_FOCAL_PER_SIDE * w, "pixels")?;
+        check("fy", self.fy, MIN_FOCAL_PER_SIDE * h, MAX_FOCAL_PER_SIDE * h, "pixels")?;
+        check("cx", self.cx, -0.5, w - 0.5, "pixels")?;
+        check("cy", self.cy, -0.5, h - 0.5, "pixels")?;
+        check("height_m", self.height_m, MIN_CAMERA_HEIGHT_M, MAX_CAMERA_HEIGHT_M, "metres")?;
+        check("pitch_rad", self.pitch_rad, -MAX_CAMERA_PITCH_RAD, MAX_CAMERA_PITCH_RAD, "radians")?;
         Ok(self)
+    }
+
+    /// Whether a frame of `width × height` can be this camera's view resized: its aspect ratio is within
+    /// [`ASPECT_TOLERANCE`] of the camera's (a crop, or another camera, is not).
+    pub fn frames(&self, width: u32, height: u32) -> bool {
+        let ratio = |w: u32, h: u32| f64::from(w) / f64::from(h.max(1));
+        (ratio(width, height) / ratio(self.width, self.height) - 1.0).abs() <= ASPECT_TOLERANCE
     }
 
     /// The camera for frames of `width × height`, in the vision module's terms.
@@ -108,11 +118,12 @@ mod tests {
         let cases = [
             (Camera { width: 0, ..camera() }, "camera.width", "1..=16384"),
             (Camera { height: MAX_CAMERA_SIDE_PX + 1, ..camera() }, "camera.height", "got 16385"),
-            (Camera { fx: 0.0, ..camera() }, "camera.fx", "(0, 64000]"),
+            (Camera { fx: 0.0, ..camera() }, "camera.fx", "[64, 64000]"),
+            (Camera { fx: 63.9, ..camera() }, "camera.fx", "got 63.9"),
             (Camera { fy: f64::NAN, ..camera() }, "camera.fy", "got NaN"),
             (Camera { cx: 640.0, ..camera() }, "camera.cx", "[-0.5, 639.5]"),
             (Camera { cy: -1.0, ..camera() }, "camera.cy", "got -1"),
-            (Camera { height_m: 0.0, ..camera() }, "camera.height_m", "(0, 10]"),
+            (Camera { height_m: 0.0, ..camera() }, "camera.height_m", "[0.05, 10]"),
             (Camera { height_m: f64::INFINITY, ..camera() }, "camera.height_m", "got inf"),
             (Camera { pitch_rad: -1.6, ..camera() }, "camera.pitch_rad", "[-1.5, 1.5] radians, got -1.6"),
         ];
@@ -121,6 +132,13 @@ mod tests {
             assert_eq!(e.field, field);
             assert!(e.message.contains(said), "{field}: {}", e.message);
         }
+    }
+
+    /// A frame resized from the camera's is its view; one of another aspect ratio is not.
+    #[test]
+    fn a_frame_is_the_cameras_view_when_its_aspect_ratio_matches() {
+        assert!(camera().frames(640, 480) && camera().frames(320, 240) && camera().frames(1282, 960));
+        assert!(!camera().frames(1280, 720) && !camera().frames(480, 640));
     }
 
     /// A camera calibrated at 1280×960 serves 640×480 frames with half its focal lengths.

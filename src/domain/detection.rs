@@ -25,8 +25,9 @@ pub struct StageSwitches {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct StageTiming {
     /// Stage name: pairing, load, decode (the live and the reference frame, side by side),
-    /// reference_descriptors, descriptors, attention, alignment, warp, detector, postprocess, encode (the
-    /// mask and probability PNGs), store, total.
+    /// reference_descriptors, descriptors, attention, alignment, geometry (the two-view refinement of
+    /// alignment, on a site with a camera), warp, detector, postprocess, encode (the mask and probability
+    /// PNGs), store, total.
     pub stage: String,
     /// Milliseconds.
     pub ms: f64,

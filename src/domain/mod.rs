@@ -10,7 +10,10 @@ mod ids;
 mod pose;
 mod reference;
 
-pub use camera::{Camera, MAX_CAMERA_HEIGHT_M, MAX_CAMERA_PITCH_RAD, MAX_CAMERA_SIDE_PX, MAX_FOCAL_PER_SIDE};
+pub use camera::{
+    Camera, MAX_CAMERA_HEIGHT_M, MAX_CAMERA_PITCH_RAD, MAX_CAMERA_SIDE_PX, MAX_FOCAL_PER_SIDE, MIN_CAMERA_HEIGHT_M,
+    MIN_FOCAL_PER_SIDE,
+};
 pub use detection::{Detection, ModelVersion, PairedFrame, StageSwitches, StageTiming};
 pub use ids::{RunId, SiteId};
 pub use pose::{MAX_COORDINATE_M, Pose, angle_difference, normalize_yaw};

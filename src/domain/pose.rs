@@ -51,6 +51,12 @@ impl Pose {
     }
 }
 
+impl From<Pose> for crate::vision::calibrated::PlanarPose {
+    fn from(p: Pose) -> Self {
+        Self { x: p.x, y: p.y, yaw: p.yaw }
+    }
+}
+
 /// Maps any finite angle to (−π, π]. An angle already there is returned as it is (the wrap-around
 /// arithmetic would change its last bits), and −0 becomes 0, so that both databases store the same value.
 pub fn normalize_yaw(yaw: f64) -> f64 {

@@ -208,8 +208,8 @@ async fn register(
         Err(s) => bail!("creating site {site}: {s}"),
     }
     let stored = map.get_site(pb::GetSiteRequest { site_id: site.into() }).await?.into_inner();
-    if with_camera && stored.camera.is_none() {
-        bail!("site {site} exists without a camera: evaluate with the camera under another --site-prefix");
+    if with_camera && stored.camera != camera {
+        bail!("site {site} exists without the data set's camera: evaluate with it under another --site-prefix");
     }
     let existing = stored.reference_count;
     if existing as usize >= frames.len() {

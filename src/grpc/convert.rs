@@ -1,7 +1,7 @@
 //! Conversions between protocol messages and domain or service types.
 
 use super::pb;
-use crate::domain::{Camera, Reference, Run, Site};
+use crate::domain::{Camera, Invalid, Reference, Run, Site};
 use crate::error::Error;
 use crate::service::{ItemOutcome, PairedReference, PairingOverrides, RegisterInput};
 
@@ -27,29 +27,33 @@ pub fn site(s: Site) -> pb::Site {
 
 pub fn camera_message(c: Camera) -> pb::Camera {
     pb::Camera {
-        width: c.width,
-        height: c.height,
-        fx: c.fx,
-        fy: c.fy,
-        cx: c.cx,
-        cy: c.cy,
-        height_m: c.height_m,
-        pitch_rad: c.pitch_rad,
+        width: Some(c.width),
+        height: Some(c.height),
+        fx: Some(c.fx),
+        fy: Some(c.fy),
+        cx: Some(c.cx),
+        cy: Some(c.cy),
+        height_m: Some(c.height_m),
+        pitch_rad: Some(c.pitch_rad),
     }
 }
 
-/// A camera as the client sent it; [`crate::service::Service::create_site`] validates it.
-pub fn camera(c: pb::Camera) -> Camera {
-    Camera {
-        width: c.width,
-        height: c.height,
-        fx: c.fx,
-        fy: c.fy,
-        cx: c.cx,
-        cy: c.cy,
-        height_m: c.height_m,
-        pitch_rad: c.pitch_rad,
+/// A camera as the client sent it, every field present; [`crate::service::Service::create_site`] checks
+/// the values.
+pub fn camera(c: pb::Camera) -> Result<Camera, Invalid> {
+    fn required<T>(value: Option<T>, field: &str) -> Result<T, Invalid> {
+        value.ok_or_else(|| Invalid::new(format!("camera.{field}"), "is required"))
     }
+    Ok(Camera {
+        width: required(c.width, "width")?,
+        height: required(c.height, "height")?,
+        fx: required(c.fx, "fx")?,
+        fy: required(c.fy, "fy")?,
+        cx: required(c.cx, "cx")?,
+        cy: required(c.cy, "cy")?,
+        height_m: required(c.height_m, "height_m")?,
+        pitch_rad: required(c.pitch_rad, "pitch_rad")?,
+    })
 }
 
 pub fn reference(r: Reference) -> pb::Reference {

@@ -62,8 +62,8 @@ fn optional(limit: u32) -> Option<u32> {
 impl ReferenceMap for ReferenceMapApi {
     async fn create_site(&self, request: Request<pb::CreateSiteRequest>) -> Reply<pb::Site> {
         let m = request.into_inner();
-        let site =
-            self.service.create_site(&Caller::anonymous(), &m.id, &m.name, m.camera.map(convert::camera)).await?;
+        let camera = m.camera.map(convert::camera).transpose().map_err(Error::from)?;
+        let site = self.service.create_site(&Caller::anonymous(), &m.id, &m.name, camera).await?;
         Ok(Response::new(convert::site(site)))
     }
 

@@ -11,7 +11,7 @@ use uuid::Uuid;
 use super::png::{mask_png, unit_png};
 use super::references::{parse_pose, parse_time};
 use super::{Caller, PairingOverrides, Service, decode_image};
-use crate::domain::{Detection, Invalid, ModelVersion, PairedFrame, SiteId, StageSwitches};
+use crate::domain::{Camera, Detection, Invalid, ModelVersion, PairedFrame, SiteId, StageSwitches};
 use crate::error::{Error, Result};
 use crate::pipeline::{Settings, Timings, Views, detect, prepare};
 use crate::vision::DescriptorGrid;
@@ -130,6 +130,37 @@ fn validate(options: &DetectOptions) -> Result<Option<Polarity>> {
 }
 
 impl Service {
+    /// The site's camera where stage 1 is to use it: not switched off, the site has one, the warp is on and
+    /// DIS aligns (a learned aligner replaces stage 1 whole). `options.camera: true` where it cannot be
+    /// used is refused, so that a client never believes it was.
+    async fn camera_for(
+        &self,
+        site: &SiteId,
+        options: &DetectOptions,
+        learned_aligner: bool,
+    ) -> Result<Option<Camera>> {
+        let insisted = options.camera == Some(true);
+        let refuse = |why: String| Err(Invalid::new("options.camera", why).into());
+        if options.camera == Some(false) {
+            return Ok(None);
+        }
+        if options.warp == Some(false) {
+            return if insisted {
+                refuse("needs stage 1, which options.warp false switches off".into())
+            } else {
+                Ok(None)
+            };
+        }
+        if learned_aligner {
+            let why = "this server's stage 1 is its learned aligner (inference.aligner_model), which takes no camera";
+            return if insisted { refuse(why.into()) } else { Ok(None) };
+        }
+        match self.inner.storage.db.site_camera(site).await? {
+            None if insisted => refuse(format!("site {site} has no camera; create the site with one to use it")),
+            camera => Ok(camera),
+        }
+    }
+
     /// Runs detection on one live frame and stores the result.
     pub async fn detect(&self, caller: &Caller, site: &str, input: DetectInput) -> Result<DetectionOutcome> {
         let started = Instant::now();
@@ -146,16 +177,16 @@ impl Service {
         let mut timings = Timings::default();
         let pairing_start = Instant::now();
         let live_pose = parse_pose(input.pose)?;
+        let camera = self.camera_for(&site_id, &options, models.aligner.is_some()).await?;
         let paired = self.pair(caller, site, input.pose, &options.pairing).await?;
-        let camera = match (options.camera, self.inner.storage.db.site_camera(&site_id).await?) {
-            (Some(false), _) => None,
-            (_, Some(camera)) => Some(camera),
-            (Some(true), None) => {
-                let why = format!("site {site_id} has no camera; create the site with one to use it");
-                return Err(Invalid::new("options.camera", why).into());
-            }
-            (None, None) => None,
-        };
+        let reference = &paired.matched.reference;
+        if let Some(c) = camera.filter(|c| !c.frames(reference.width, reference.height)) {
+            let why = format!(
+                "the paired reference {} is {}x{}, not the site camera's {}x{} view resized; send camera false",
+                reference.id, reference.width, reference.height, c.width, c.height
+            );
+            return Err(Invalid::new("options.camera", why).into());
+        }
         timings.since("pairing", pairing_start);
 
         let load_start = Instant::now();
@@ -207,6 +238,14 @@ impl Service {
                     rayon::join(|| decode_image(&image, &limits), || decode_image(&reference_bytes, &limits))
                 });
                 let ((checked, live), (_, reference)) = (live?, reference?);
+                if let Some(c) = settings.views.map(|v| v.camera).filter(|c| !c.frames(checked.width, checked.height)) {
+                    let why = format!(
+                        "the live frame is {}x{}, not the site camera's {}x{} view resized (the aspect ratios \
+                         differ); send options.camera false",
+                        checked.width, checked.height, c.width, c.height
+                    );
+                    return Err(Invalid::new("image", why).into());
+                }
                 let internal = |e: String| Error::internal(anyhow::anyhow!(e));
                 let sequence = timings.time("reference_descriptors", || {
                     sequence_blobs

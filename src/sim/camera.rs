@@ -20,6 +20,12 @@ pub struct Pose2 {
     pub yaw: f64,
 }
 
+impl From<Pose2> for crate::vision::calibrated::PlanarPose {
+    fn from(p: Pose2) -> Self {
+        Self { x: p.x, y: p.y, yaw: p.yaw }
+    }
+}
+
 /// Pinhole intrinsics in pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {

@@ -46,6 +46,14 @@ check "readyz answers 200" curl -sf "http://$http/readyz" -o /dev/null
 created=$(curl -s -w '\n%{http_code}' -X POST "http://$http/v1/sites" -H 'content-type: application/json' -d '{"id":"smoke","name":"Smoke test"}')
 check "curl creates a site (201)" test "$(tail -1 <<<"$created")" = 201
 
+camera='{"width":640,"height":480,"fx":512.0,"fy":512.0,"cx":319.5,"cy":239.5,"height_m":0.9,"pitch_rad":0.26}'
+with_camera=$(curl -s -w '\n%{http_code}' -X POST "http://$http/v1/sites" -H 'content-type: application/json' -d "{\"id\":\"robots\",\"camera\":$camera}")
+check "curl creates a site with a camera (201)" test "$(tail -1 <<<"$with_camera")" = 201
+gsite=$("$grpcurl" -plaintext -d '{"site_id":"robots"}' "$grpc" changedet.v1.ReferenceMap/GetSite)
+check "grpcurl reads the site's camera back" test "$(json '[d["camera"]["fx"], d["camera"]["heightM"]]' <<<"$gsite")" = "[512, 0.9]"
+gbad=$("$grpcurl" -plaintext -d '{"id":"bad","camera":{"width":640,"height":480,"fy":512}}' "$grpc" changedet.v1.ReferenceMap/CreateSite 2>&1 || true)
+check "grpcurl camera without fx is InvalidArgument: camera.fx is required" grep -q 'InvalidArgument.*camera.fx: is required' <<<"$(tr '\n' ' ' <<<"$gbad")"
+
 # Each frame is a distinct, valid 4x1 PNG whose colour depends on its number.
 frame() { python3 - "$1" <<'PY'
 import struct, sys, zlib

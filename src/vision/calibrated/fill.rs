@@ -115,19 +115,27 @@ impl Level {
     /// The start of this level's relaxation from the coarser level's solution, bilinear between the
     /// coarse cells' centres.
     fn prolong(&self, coarse: &Level, rho: &[f64]) -> Vec<f64> {
-        let at = |x: usize, y: usize| rho[y * coarse.width + x];
         (0..self.width * self.height)
             .map(|c| {
-                let gx = (((c % self.width) as f64 + 0.5) / 2.0 - 0.5).clamp(0.0, (coarse.width - 1) as f64);
-                let gy = (((c / self.width) as f64 + 0.5) / 2.0 - 0.5).clamp(0.0, (coarse.height - 1) as f64);
-                let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
-                let (x1, y1) = ((x0 + 1).min(coarse.width - 1), (y0 + 1).min(coarse.height - 1));
-                let (fx, fy) = (gx - x0 as f64, gy - y0 as f64);
-                (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy)
-                    + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
+                let at = [(c % self.width) as f64, (c / self.width) as f64];
+                between_centres(rho, (coarse.width, coarse.height), 2, at)
             })
             .collect()
     }
+}
+
+/// The value at `at` of a row-major grid of `size` cells, each covering `side × side` positions of a finer
+/// grid whose centres are at integers (so cell c's centre is at (c + 0.5)·side − 0.5): bilinear between
+/// cell centres, clamped at the border.
+fn between_centres(cells: &[f64], size: (usize, usize), side: usize, at: [f64; 2]) -> f64 {
+    let (gw, gh) = size;
+    let gx = ((at[0] + 0.5) / side as f64 - 0.5).clamp(0.0, (gw - 1) as f64);
+    let gy = ((at[1] + 0.5) / side as f64 - 0.5).clamp(0.0, (gh - 1) as f64);
+    let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(gw - 1), (y0 + 1).min(gh - 1));
+    let (fx, fy) = (gx - x0 as f64, gy - y0 as f64);
+    let v = |x: usize, y: usize| cells[y * gw + x];
+    (v(x0, y0) * (1.0 - fx) + v(x1, y0) * fx) * (1.0 - fy) + (v(x0, y1) * (1.0 - fx) + v(x1, y1) * fx) * fy
 }
 
 /// Edge-aware harmonic fill of inverse depth on cells of [`CELL_PX`] from seeds `(pixel index, ρ, weight)`,
@@ -186,17 +194,7 @@ pub fn geometric_flow(
     let seeds: Vec<(usize, f64, f64)> =
         own.iter().enumerate().filter_map(|(i, r)| r.map(|rho| (i, rho, f64::from(1.0 - unc.data()[i])))).collect();
     let (gw, gh, cells) = fill(target, &seeds);
-    let filled = |x: [f64; 2]| {
-        // Cell c covers pixels c·CELL_PX ..< (c + 1)·CELL_PX, whose centres are at integers, so the cell's
-        // centre is at (c + 0.5)·CELL_PX − 0.5.
-        let gx = ((x[0] + 0.5) / CELL_PX as f64 - 0.5).clamp(0.0, (gw - 1) as f64);
-        let gy = ((x[1] + 0.5) / CELL_PX as f64 - 0.5).clamp(0.0, (gh - 1) as f64);
-        let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
-        let (x1, y1) = ((x0 + 1).min(gw - 1), (y0 + 1).min(gh - 1));
-        let (fx, fy) = (gx - x0 as f64, gy - y0 as f64);
-        let at = |x: usize, y: usize| cells[y * gw + x];
-        (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy) + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
-    };
+    let filled = |x: [f64; 2]| between_centres(&cells, (gw, gh), CELL_PX, x);
     FlowField::from_fn_par(w, h, |px, py| {
         let i = py * w + px;
         let x = pixel(i);

@@ -41,6 +41,12 @@ impl Camera {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
 
+    /// `K⁻¹`, in closed form (the focal lengths are positive: `domain::Camera::validate`).
+    fn inverse_intrinsic_matrix(&self) -> Matrix3<f64> {
+        let (a, b) = (1.0 / self.fx, 1.0 / self.fy);
+        Matrix3::new(a, 0.0, -self.cx * a, 0.0, b, -self.cy * b, 0.0, 0.0, 1.0)
+    }
+
     /// The camera's axes (rows: right, down, forward, the OpenCV axes) and its optical centre in the map
     /// frame (z up): yaw turns about z, the pitch tilts the optical axis down, the centre is `height_m`
     /// above the pose. The simulator renders with the same model (`sim::Camera::frame`; a test holds the
@@ -69,6 +75,10 @@ pub struct PlanarPose {
     pub yaw: f64,
 }
 
+/// Matches nearer the horizon than this sine of their ray's angle below it do not take part in the floor
+/// scale: there the floor is far, and its inverse depth poorly determined.
+const FLOOR_MIN_SINE: f64 = 0.1;
+
 /// A match: a live pixel and where it lies in the reference.
 pub type Match = ([f64; 2], [f64; 2]);
 
@@ -83,6 +93,8 @@ pub struct Geometry {
     fundamental: Matrix3<f64>,
     /// Inverse depth of the floor along a live pixel's ray is `max(0, floor · x̃)`.
     floor: Vector3<f64>,
+    /// The camera's height above the floor, metres.
+    height_m: f64,
 }
 
 fn homogeneous(x: [f64; 2]) -> Vector3<f64> {
@@ -95,13 +107,14 @@ impl Geometry {
         let (r_live, o_live) = camera.axes(live);
         let (r_ref, o_ref) = camera.axes(reference);
         let k = camera.intrinsic_matrix();
-        let k_inv = k.try_inverse().unwrap_or_else(Matrix3::identity);
+        let k_inv = camera.inverse_intrinsic_matrix();
         // The map's up axis in live camera coordinates; a ray `K⁻¹ x̃` meets the floor at depth
         // `height / -(up · K⁻¹ x̃)`.
         let up = r_live.column(2).into_owned();
         let h_inf = k * r_ref * r_live.transpose() * k_inv;
         let kt = k * (r_ref * (o_live - o_ref));
-        Self { h_inf, kt, fundamental: kt.cross_matrix() * h_inf, floor: -(k_inv.transpose() * up) / camera.height_m }
+        let floor = -(k_inv.transpose() * up) / camera.height_m;
+        Self { h_inf, kt, fundamental: kt.cross_matrix() * h_inf, floor, height_m: camera.height_m }
     }
 
     /// The same rotation with the baseline `factor` times as long (the epipolar lines do not change).
@@ -158,7 +171,9 @@ impl Geometry {
         let mut hist = [0.0f64; BINS];
         for &(x, y) in matches {
             let floor = self.floor_inverse_depth(x);
-            if floor < 0.1 || self.epipolar_distance(x, y) > max_epipolar_px {
+            // `height · ρ_floor` is about the sine of the ray's angle below the horizon: well below is
+            // more than about 6°, whatever the camera's height.
+            if self.height_m * floor < FLOOR_MIN_SINE || self.epipolar_distance(x, y) > max_epipolar_px {
                 continue;
             }
             let ratio = self.inverse_depth(x, y) / floor;
@@ -170,7 +185,9 @@ impl Geometry {
         let smoothed = |i: usize| {
             (i.saturating_sub(2)..=(i + 2).min(BINS - 1)).map(|j| hist[j] * (3.0 - i.abs_diff(j) as f64)).sum::<f64>()
         };
-        let (bin, _) = (0..BINS).map(|i| (i, smoothed(i))).max_by(|a, b| a.1.total_cmp(&b.1))?;
+        // The first of equal peaks.
+        let (bin, _) =
+            (0..BINS).map(|i| (i, smoothed(i))).fold((0, f64::MIN), |best, c| if c.1 > best.1 { c } else { best });
         let count: f64 = (bin.saturating_sub(2)..=(bin + 2).min(BINS - 1)).map(|j| hist[j]).sum();
         // A match at ratio q has inverse depth q·ρ_floor under this baseline, so the floor's baseline is q
         // times longer.

@@ -24,7 +24,7 @@ pub use geometry::{Camera, Geometry, Match, PlanarPose};
 pub use pose::{confident_matches, refine_pose};
 
 use crate::vision::GrayImage;
-use crate::vision::flow::{DisParams, dense_flow_guided};
+use crate::vision::flow::{DisParams, FlowField, dense_flow_guided};
 use crate::vision::uncertainty::{Alignment, UncertaintyParams, uncertainty};
 use fill::geometric_flow;
 
@@ -89,9 +89,22 @@ impl Geometries {
     }
 }
 
+/// What [`align`] gives.
+pub struct Refined {
+    /// The geometric flow, live → reference.
+    pub flow: FlowField,
+    /// Its uncertainty, when asked for: per pixel the larger of the geometric flows' own (forward–backward
+    /// consistency and photometric residual) and the last DIS pass's.
+    pub uncertainty: Option<GrayImage>,
+    /// The live → reference geometry used.
+    pub geometry: Geometry,
+}
+
 /// Stage 1 with the camera known, from the caller's first pass `first` (DIS with its prior, both
-/// directions). `poses` are the SLAM poses `(live, reference)`. Returns the alignment (the geometric flow,
-/// the last DIS pass's backward flow and uncertainty) and the live → reference geometry used.
+/// directions). `poses` are the SLAM poses `(live, reference)`. With `with_uncertainty` the uncertainty is
+/// computed for the flow returned: the geometric flows' own consistency alone misses their errors (forward
+/// and backward come from one geometry, so they agree even where it is wrong), DIS's alone misses where
+/// the fill departs from DIS; the larger of the two ranks errors best (sparsification, `docs/results.md`).
 #[allow(clippy::too_many_arguments)]
 pub fn align(
     camera: &Camera,
@@ -102,15 +115,19 @@ pub fn align(
     dis: &DisParams,
     unc_params: &UncertaintyParams,
     params: &CalibratedParams,
-) -> (Alignment, Geometry) {
+    with_uncertainty: bool,
+) -> Refined {
     let mut al = first;
     let mut geo = Geometries::new(camera, poses, &al, params);
     let mut guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
+    let backward_guide = |al: &Alignment, geo: &Geometries| {
+        let unc = uncertainty(reference, live, &al.backward, &al.flow, unc_params).ok()?;
+        Some(geometric_flow(reference, &al.backward, &unc, &geo.backward, params))
+    };
     for _ in 1..params.passes {
-        let Ok(backward_unc) = uncertainty(reference, live, &al.backward, &al.flow, unc_params) else {
+        let Some(backward_guide) = backward_guide(&al, &geo) else {
             break;
         };
-        let backward_guide = geometric_flow(reference, &al.backward, &backward_unc, &geo.backward, params);
         let (flow, backward) = rayon::join(
             || dense_flow_guided(live, reference, &[&guide], dis),
             || dense_flow_guided(reference, live, &[&backward_guide], dis),
@@ -122,8 +139,12 @@ pub fn align(
         geo = Geometries::new(camera, poses, &al, params);
         guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
     }
-    al.flow = guide;
-    (al, geo.forward)
+    let uncertainty = with_uncertainty
+        .then(|| backward_guide(&al, &geo))
+        .flatten()
+        .and_then(|backward| uncertainty(live, reference, &guide, &backward, unc_params).ok())
+        .map(|u| GrayImage::from_fn_par(u.width(), u.height(), |x, y| u.get(x, y).max(al.uncertainty.get(x, y))));
+    Refined { flow: guide, uncertainty, geometry: geo.forward }
 }
 
 #[cfg(test)]
