@@ -34,7 +34,8 @@ pub struct DetectOptions {
     /// Stage 2 (attention mask); default on.
     pub attention: Option<bool>,
     /// Stage 1's use of the site's camera (the two-view geometry of the two poses); default: on where the
-    /// site has a camera. `true` for a site without one is `invalid_argument`.
+    /// site has a camera. `true` where it cannot be used (a site without one, `warp` false, a server whose
+    /// stage 1 is a learned aligner) is `invalid_argument`.
     pub camera: Option<bool>,
     /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
     /// chosen on its validation data; on when the model does not say).
@@ -182,7 +183,7 @@ impl Service {
         let reference = &paired.matched.reference;
         if let Some(c) = camera.filter(|c| !c.frames(reference.width, reference.height)) {
             let why = format!(
-                "the paired reference {} is {}x{}, not the site camera's {}x{} view resized; send camera false",
+                "the paired reference {} is {}x{}, not the site camera's {}x{} view resized; send options.camera false",
                 reference.id, reference.width, reference.height, c.width, c.height
             );
             return Err(Invalid::new("options.camera", why).into());
