@@ -78,9 +78,22 @@ impl Camera {
 
     /// Whether a frame of `width × height` can be this camera's view resized: its aspect ratio is within
     /// [`ASPECT_TOLERANCE`] of the camera's (a crop, or another camera, is not).
-    pub fn frames(&self, width: u32, height: u32) -> bool {
+    fn frames(&self, width: u32, height: u32) -> bool {
         let ratio = |w: u32, h: u32| f64::from(w) / f64::from(h.max(1));
         (ratio(width, height) / ratio(self.width, self.height) - 1.0).abs() <= ASPECT_TOLERANCE
+    }
+
+    /// [`Camera::frames`] as a refusal naming `field`, `what` being the frame in words.
+    pub fn check_view(&self, field: &str, what: &str, width: u32, height: u32) -> Result<(), Invalid> {
+        if self.frames(width, height) {
+            return Ok(());
+        }
+        let why = format!(
+            "{what} is {width}x{height}, not the site camera's {}x{} view resized (the aspect ratios differ); \
+             send options.camera false",
+            self.width, self.height
+        );
+        Err(Invalid::new(field, why))
     }
 
     /// The camera for frames of `width × height`, in the vision module's terms.

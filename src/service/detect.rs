@@ -181,12 +181,9 @@ impl Service {
         let camera = self.camera_for(&site_id, &options, models.aligner.is_some()).await?;
         let paired = self.pair(caller, site, input.pose, &options.pairing).await?;
         let reference = &paired.matched.reference;
-        if let Some(c) = camera.filter(|c| !c.frames(reference.width, reference.height)) {
-            let why = format!(
-                "the paired reference {} is {}x{}, not the site camera's {}x{} view resized; send options.camera false",
-                reference.id, reference.width, reference.height, c.width, c.height
-            );
-            return Err(Invalid::new("options.camera", why).into());
+        if let Some(c) = &camera {
+            let what = format!("the paired reference {}", reference.id);
+            c.check_view("options.camera", &what, reference.width, reference.height)?;
         }
         timings.since("pairing", pairing_start);
 
@@ -239,13 +236,8 @@ impl Service {
                     rayon::join(|| decode_image(&image, &limits), || decode_image(&reference_bytes, &limits))
                 });
                 let ((checked, live), (_, reference)) = (live?, reference?);
-                if let Some(c) = settings.views.map(|v| v.camera).filter(|c| !c.frames(checked.width, checked.height)) {
-                    let why = format!(
-                        "the live frame is {}x{}, not the site camera's {}x{} view resized (the aspect ratios \
-                         differ); send options.camera false",
-                        checked.width, checked.height, c.width, c.height
-                    );
-                    return Err(Invalid::new("image", why).into());
+                if let Some(views) = &settings.views {
+                    views.camera.check_view("image", "the live frame", checked.width, checked.height)?;
                 }
                 let internal = |e: String| Error::internal(anyhow::anyhow!(e));
                 let sequence = timings.time("reference_descriptors", || {

@@ -72,7 +72,7 @@ impl Database {
         row.as_ref().map(site_from_row).transpose()
     }
 
-    /// A site's camera: `Ok(None)` for a site without one or no such site (detection pairs first, and
+    /// A site's camera: `Ok(None)` for a site without one or no such site (detection pairs next, and
     /// pairing refuses an unknown site).
     pub async fn site_camera(&self, id: &SiteId) -> Result<Option<Camera>> {
         let row =

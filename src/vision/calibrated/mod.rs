@@ -72,16 +72,16 @@ impl Geometries {
     /// From the SLAM poses `(live, reference)` and the alignment `al`: the live pose corrected and the
     /// baseline scaled on its confident matches, unless the poses are exact.
     fn new(camera: &Camera, poses: (PlanarPose, PlanarPose), al: &Alignment, params: &CalibratedParams) -> Self {
-        let (mut live, reference) = poses;
-        let mut scale = None;
-        if !params.exact_poses {
-            let matches = confident_matches(&al.flow, &al.uncertainty, MATCH_STEP, params.max_uncertainty);
-            live = refine_pose(camera, live, reference, &matches, params.pose_prior);
-            if params.floor {
-                scale = Geometry::new(camera, live, reference).floor_scale(&matches, params.max_epipolar_px);
-            }
-        }
+        // Exact poses are fitted to no matches: the pose search then keeps them, and the floor scale finds
+        // no peak.
+        let matches = match params.exact_poses {
+            true => Vec::new(),
+            false => confident_matches(&al.flow, &al.uncertainty, MATCH_STEP, params.max_uncertainty),
+        };
+        let (slam, reference) = poses;
+        let live = refine_pose(camera, slam, reference, &matches, params.pose_prior);
         let (forward, backward) = (Geometry::new(camera, live, reference), Geometry::new(camera, reference, live));
+        let scale = if params.floor { forward.floor_scale(&matches, params.max_epipolar_px) } else { None };
         match scale {
             Some(q) => Self { forward: forward.scaled(q), backward: backward.scaled(q) },
             None => Self { forward, backward },

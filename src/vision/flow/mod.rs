@@ -255,8 +255,8 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
 /// Dense flow like [`dense_flow`], guided by full-resolution flow fields instead of a homography: every
 /// patch is also offered each guide's displacement at its centre, and the first guide seeds the coarsest
 /// level (no global translation search). A second pass uses it when a first estimate of the scene exists
-/// (the calibrated stage 1 under evaluation in `examples/flow_eval`), so that patches whose coarse-to-fine
-/// start was wrong by tens of pixels can still lock onto the right match. Without a guide, or with
+/// (the calibrated stage 1, [`crate::vision::calibrated`]), so that patches whose coarse-to-fine start was
+/// wrong by tens of pixels can still lock onto the right match. Without a guide, or with
 /// frames or guides of different sizes, the result is a zero flow of the target's size.
 pub fn dense_flow_guided(
     target: &GrayImage,
