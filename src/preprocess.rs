@@ -13,7 +13,10 @@
 //! - `attention_inliers.png`, `attention_unexplained.png`: the attention grid
 //!   in both polarities (8-bit, 255 = attend, grid size),
 //!
-//! and `<out>/preprocess.json` lists the frames with their pairing. The live
+//! and `<out>/preprocess.json` lists the frames with their pairing. With
+//! `--camera`, stage 1 is refined with the data set's camera, as the service
+//! refines it for a site created with that camera (`changedet eval --camera`):
+//! a detector meant for such sites is trained on that warp. The live
 //! frame and its ground-truth mask stay in the data set. Frames that cannot be
 //! paired (no reference within the pairing limits) are counted and skipped,
 //! exactly as the service would refuse them.
@@ -30,7 +33,7 @@ use crate::config::Config;
 use crate::domain::{Pose, RunId, StageSwitches};
 use crate::index::SiteMap;
 use crate::inference::{Models, PatchDescriptor, init_runtime};
-use crate::pipeline::{Prepared, Settings, Timings, prepare};
+use crate::pipeline::{Prepared, Settings, Timings, Views, prepare};
 use crate::sim::{Dataset, Domain, DomainEntry, FrameEntry, RunKind};
 use crate::vision::attention::Polarity;
 use crate::vision::{DescriptorGrid, Mask, RgbImage};
@@ -59,6 +62,10 @@ pub struct PreprocessArgs {
     /// Replace an existing output.
     #[arg(long)]
     pub overwrite: bool,
+    /// Refine stage 1 with the data set's camera and the two SLAM poses, as the service does on a site
+    /// created with that camera.
+    #[arg(long)]
+    pub camera: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -83,6 +90,8 @@ struct Manifest {
     dataset_seed: u64,
     working_size: (usize, usize),
     sequence_half_length: u32,
+    /// Whether stage 1 used the data set's camera (`--camera`).
+    camera: bool,
     descriptor_sha256: String,
     frames: Vec<FrameRecord>,
     /// Live frames without a reference within the pairing limits, per domain.
@@ -91,6 +100,12 @@ struct Manifest {
 
 fn vision_rgb(image: &image::RgbImage) -> Result<RgbImage> {
     Ok(RgbImage::from_rgb8(image.width() as usize, image.height() as usize, image.as_raw())?)
+}
+
+/// The pose a robot would report with the frame: SLAM's, not the true one.
+fn slam_pose(frame: &FrameEntry) -> Result<Pose> {
+    let p = frame.slam_pose;
+    Ok(Pose::new(p.x, p.y, p.yaw)?)
 }
 
 /// Stable reference ids for the index: run position and frame index.
@@ -111,7 +126,7 @@ pub fn index_references(entry: &DomainEntry) -> Result<(SiteMap, ReferenceFrames
         let run_id = RunId::parse(&run.id)?;
         for f in &run.frames {
             let id = reference_id(r, f.index);
-            rows.push((id, run_id.clone(), f.index as u64, Pose::new(f.slam_pose.x, f.slam_pose.y, f.slam_pose.yaw)?));
+            rows.push((id, run_id.clone(), f.index as u64, slam_pose(f)?));
             frames.insert(id, (run.id.as_str(), f));
         }
     }
@@ -174,6 +189,9 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
     init_runtime(&config.inference).map_err(anyhow::Error::msg)?;
     let models = Models::load(&config.inference).map_err(anyhow::Error::msg)?;
     let descriptor = models.descriptor.as_ref().context("preprocess needs inference.descriptor_model")?;
+    if args.camera && models.aligner.is_some() {
+        bail!("--camera: stage 1 is the configured learned aligner (inference.aligner_model), which takes no camera");
+    }
     let dataset = Dataset::load(&args.data)?;
     let domains: Vec<Domain> = if args.domains.is_empty() {
         dataset.manifest.domains.iter().map(|d| d.domain).collect()
@@ -189,6 +207,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         attention: config.attention.params(),
         views: None,
     };
+    let camera = args.camera.then(|| dataset.manifest.camera.site_camera());
     let mut frames = Vec::new();
     let mut unpaired = HashMap::new();
     let started = Instant::now();
@@ -202,7 +221,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
             .flat_map(|r| r.frames.iter().map(move |f| (r.id.as_str(), f)))
             .collect();
         for (n, (run, frame)) in live_frames.iter().enumerate() {
-            let pose = Pose::new(frame.slam_pose.x, frame.slam_pose.y, frame.slam_pose.yaw)?;
+            let pose = slam_pose(frame)?;
             let Ok(paired) = references.map.pair(&pose, &pairing) else {
                 *unpaired.entry(domain.name().to_owned()).or_insert(0) += 1;
                 continue;
@@ -216,7 +235,11 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
             let matched = paired.sequence.iter().position(|id| *id == paired.matched).unwrap_or(0);
             let live = vision_rgb(&dataset.rgb(frame)?)?;
             let reference = vision_rgb(&dataset.rgb(ref_frame)?)?;
-            let settings = Settings { matched, ..settings };
+            let views = match camera {
+                Some(camera) => Some(Views { camera, live: pose, reference: slam_pose(ref_frame)? }),
+                None => None,
+            };
+            let settings = Settings { matched, views, ..settings };
             let prepared = prepare(
                 descriptor,
                 models.aligner.as_ref(),
@@ -257,6 +280,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         dataset_seed: dataset.manifest.seed,
         working_size: descriptor.input_size(),
         sequence_half_length: pairing.sequence_half_length,
+        camera: args.camera,
         descriptor_sha256: descriptor.info().sha256.clone(),
         frames,
         unpaired,

@@ -604,6 +604,7 @@ async fn preprocess_writes_what_the_service_computes() {
         sequence_half_length: Some(1),
         config: None,
         overwrite: false,
+        camera: false,
     };
     let run_args = args.clone();
     tokio::task::spawn_blocking(move || changedet::preprocess::run(&run_args)).await.unwrap().unwrap();
@@ -637,6 +638,70 @@ async fn preprocess_writes_what_the_service_computes() {
         body["attention"]["cells"].as_array().unwrap().iter().map(|c| c.as_u64().unwrap() as u8 * 255).collect();
     assert_eq!(served, preprocessed.into_raw());
     server.stop().await;
+}
+
+/// `changedet preprocess --camera` warps with the two-view geometry, as the service does on a site with a
+/// camera: on the unchanged pixels, the reference it writes is nearer the reference warped by the true flow
+/// (the simulator's depth and true poses) than the plain warp is.
+#[test]
+fn preprocess_with_the_camera_refines_the_warp() {
+    let ds = &dataset().1;
+    let outputs = [false, true].map(|camera| {
+        let out = tempfile::tempdir().unwrap();
+        let args = changedet::preprocess::PreprocessArgs {
+            data: ds.root.clone(),
+            out: out.path().to_path_buf(),
+            domains: vec![DOMAIN],
+            sequence_half_length: Some(1),
+            config: None,
+            overwrite: false,
+            camera,
+        };
+        changedet::preprocess::run(&args).unwrap();
+        let manifest: Value =
+            serde_json::from_slice(&std::fs::read(out.path().join("preprocess.json")).unwrap()).unwrap();
+        assert_eq!(manifest["camera"], camera, "{manifest}");
+        (out, manifest)
+    });
+    let find = |kind: RunKind, run: &Value, index: &Value| {
+        runs(kind).into_iter().find(|(r, f)| r == run && f.index as u64 == *index).unwrap().1
+    };
+    let (mut plain_error, mut camera_error, mut pixels) = (0u64, 0u64, 0u64);
+    for (n, record) in outputs[0].1["frames"].as_array().unwrap().iter().enumerate() {
+        assert_eq!(record["index"], outputs[1].1["frames"][n]["index"]);
+        let live = find(RunKind::Live, &record["run"], &record["index"]);
+        let reference = find(RunKind::Reference, &record["reference"][0], &record["reference"][1]);
+        let truth = ground_truth(&live);
+        let gt = changedet::sim::ground_truth_flow(
+            &ds.manifest.camera,
+            &ds.depth_m(&live).unwrap(),
+            live.pose,
+            &ds.depth_m(&reference).unwrap(),
+            reference.pose,
+        );
+        let (w, h) = (gt.width as usize, gt.height as usize);
+        let reference_rgb = image::load_from_memory(&file(&reference.rgb)).unwrap().into_rgb8();
+        let reference_rgb = changedet::vision::RgbImage::from_rgb8(w, h, reference_rgb.as_raw()).unwrap();
+        let true_flow = changedet::vision::flow::FlowField::from_vec(w, h, gt.flow.clone()).unwrap();
+        let true_warp = changedet::vision::warp::warp(&reference_rgb, &true_flow).unwrap();
+        let true_rgb = true_warp.image.to_rgb8();
+        let warped = |(out, manifest): &(TempDir, Value)| {
+            let rel = manifest["frames"][n]["warped"].as_str().unwrap();
+            image::open(out.path().join(rel)).unwrap().into_rgb8().into_raw()
+        };
+        let (plain, refined) = (warped(&outputs[0]), warped(&outputs[1]));
+        assert_ne!(plain, refined, "frame {}: the camera left the warp unchanged", live.index);
+        for i in (0..w * h).filter(|&i| gt.valid[i] && true_warp.valid.data()[i] && truth.as_raw()[i] == 0) {
+            let error =
+                |warp: &[u8]| (0..3).map(|c| u64::from(warp[3 * i + c].abs_diff(true_rgb[3 * i + c]))).sum::<u64>();
+            (plain_error, camera_error, pixels) =
+                (plain_error + error(&plain), camera_error + error(&refined), pixels + 1);
+        }
+    }
+    assert!(pixels > 640 * 480, "only {pixels} unchanged pixels with a true correspondence");
+    let (plain, refined) = (plain_error as f64 / pixels as f64, camera_error as f64 / pixels as f64);
+    eprintln!("mean absolute difference from the true warp: plain {plain:.2}, with the camera {refined:.2}");
+    assert!(refined < 0.8 * plain, "with the camera {refined:.2} against {plain:.2} without");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
