@@ -5,12 +5,11 @@
 //! fills reproduce affine data, so a textureless wall bounded by textured edges gets its own plane; the
 //! floor bounds everything from below, since nothing visible is farther than the floor.
 
-use rayon::prelude::*;
-
 use super::CalibratedParams;
 use super::geometry::Geometry;
 use crate::vision::GrayImage;
 use crate::vision::flow::FlowField;
+use crate::vision::image::Image;
 
 /// Side of the fill's cells, pixels.
 const CELL_PX: usize = 4;
@@ -43,9 +42,12 @@ impl Level {
             level.seed_sum[cell(i)] += rho * weight;
             level.seed_weight[cell(i)] += weight;
         }
-        for (i, &v) in target.data().iter().enumerate() {
-            level.intensity_sum[cell(i)] += v;
-            level.pixels[cell(i)] += 1.0;
+        for (y, row) in target.data().chunks_exact(w).enumerate() {
+            let cells = (y / CELL_PX) * width;
+            for (x, &v) in row.iter().enumerate() {
+                level.intensity_sum[cells + x / CELL_PX] += v;
+                level.pixels[cells + x / CELL_PX] += 1.0;
+            }
         }
         level
     }
@@ -115,27 +117,66 @@ impl Level {
     /// The start of this level's relaxation from the coarser level's solution, bilinear between the
     /// coarse cells' centres.
     fn prolong(&self, coarse: &Level, rho: &[f64]) -> Vec<f64> {
-        (0..self.width * self.height)
-            .map(|c| {
-                let at = [(c % self.width) as f64, (c / self.width) as f64];
-                between_centres(rho, (coarse.width, coarse.height), 2, at)
-            })
-            .collect()
+        BetweenCentres::new((coarse.width, coarse.height), 2, (self.width, self.height)).all(rho)
     }
 }
 
-/// The value at `at` of a row-major grid of `size` cells, each covering `side × side` positions of a finer
-/// grid whose centres are at integers (so cell c's centre is at (c + 0.5)·side − 0.5): bilinear between
-/// cell centres, clamped at the border.
-fn between_centres(cells: &[f64], size: (usize, usize), side: usize, at: [f64; 2]) -> f64 {
-    let (gw, gh) = size;
-    let gx = ((at[0] + 0.5) / side as f64 - 0.5).clamp(0.0, (gw - 1) as f64);
-    let gy = ((at[1] + 0.5) / side as f64 - 0.5).clamp(0.0, (gh - 1) as f64);
-    let (x0, y0) = (gx.floor() as usize, gy.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(gw - 1), (y0 + 1).min(gh - 1));
-    let (fx, fy) = (gx - x0 as f64, gy - y0 as f64);
-    let v = |x: usize, y: usize| cells[y * gw + x];
-    (v(x0, y0) * (1.0 - fx) + v(x1, y0) * fx) * (1.0 - fy) + (v(x0, y1) * (1.0 - fx) + v(x1, y1) * fx) * fy
+/// Where each position of a fine grid lies between the centres of one axis's cells: the two cells and the
+/// second one's weight.
+struct CellAxis {
+    lo: Vec<usize>,
+    hi: Vec<usize>,
+    weight: Vec<f64>,
+}
+
+impl CellAxis {
+    /// `positions` positions at integers, `cells` cells of `side` positions each (cell c's centre is at
+    /// (c + 0.5)·side − 0.5), clamped at the border.
+    fn new(cells: usize, side: usize, positions: usize) -> Self {
+        let mut axis = Self {
+            lo: Vec::with_capacity(positions),
+            hi: Vec::with_capacity(positions),
+            weight: Vec::with_capacity(positions),
+        };
+        for p in 0..positions {
+            let g = ((p as f64 + 0.5) / side as f64 - 0.5).clamp(0.0, (cells - 1) as f64);
+            let lo = g.floor() as usize;
+            axis.lo.push(lo);
+            axis.hi.push((lo + 1).min(cells - 1));
+            axis.weight.push(g - lo as f64);
+        }
+        axis
+    }
+}
+
+/// Bilinear interpolation between the centres of a row-major grid of cells, each covering `side × side`
+/// positions of a finer grid, at every position of that grid (the axes' weights computed once).
+struct BetweenCentres {
+    cells_wide: usize,
+    columns: CellAxis,
+    rows: CellAxis,
+}
+
+impl BetweenCentres {
+    fn new(cells: (usize, usize), side: usize, positions: (usize, usize)) -> Self {
+        let (columns, rows) = (CellAxis::new(cells.0, side, positions.0), CellAxis::new(cells.1, side, positions.1));
+        Self { cells_wide: cells.0, columns, rows }
+    }
+
+    /// The value of `cells` at fine position `(x, y)`.
+    fn at(&self, cells: &[f64], x: usize, y: usize) -> f64 {
+        let (c, r) = (&self.columns, &self.rows);
+        let v = |cx: usize, cy: usize| cells[cy * self.cells_wide + cx];
+        let (fx, fy) = (c.weight[x], r.weight[y]);
+        let row = |cy: usize| v(c.lo[x], cy) * (1.0 - fx) + v(c.hi[x], cy) * fx;
+        row(r.lo[y]) * (1.0 - fy) + row(r.hi[y]) * fy
+    }
+
+    /// The values at every fine position, row-major.
+    fn all(&self, cells: &[f64]) -> Vec<f64> {
+        let (w, h) = (self.columns.lo.len(), self.rows.lo.len());
+        (0..w * h).map(|i| self.at(cells, i % w, i / w)).collect()
+    }
 }
 
 /// Edge-aware harmonic fill of inverse depth on cells of [`CELL_PX`] from seeds `(pixel index, ρ, weight)`,
@@ -174,31 +215,28 @@ pub fn geometric_flow(
     params: &CalibratedParams,
 ) -> FlowField {
     let (w, h) = (target.width(), target.height());
-    let pixel = |i: usize| [(i % w) as f64, (i / w) as f64];
     let floor = |x: [f64; 2]| if params.floor { geometry.floor_inverse_depth(x) } else { 0.0 };
-    let own: Vec<Option<f64>> = (0..w * h)
-        .into_par_iter()
-        .map(|i| {
-            let x = pixel(i);
-            let f = flow.data()[i];
-            let y = [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])];
-            let rho = geometry.inverse_depth(x, y);
-            let lowest = 0.95 * floor(x) - 0.01;
-            (unc.data()[i] < params.max_uncertainty
-                && geometry.epipolar_distance(x, y) < params.max_epipolar_px
-                && rho > lowest
-                && rho < 1.0 / NEAREST_M)
-                .then_some(rho)
-        })
-        .collect();
+    // A confident match on its epipolar line, at a depth between the floor and the nearest surface, keeps
+    // its own inverse depth (the cheapest tests first).
+    let own_inverse_depth = |px: usize, py: usize| {
+        let i = py * w + px;
+        (unc.data()[i] < params.max_uncertainty).then_some(())?;
+        let (x, f) = ([px as f64, py as f64], flow.data()[i]);
+        let y = [x[0] + f64::from(f[0]), x[1] + f64::from(f[1])];
+        (geometry.epipolar_distance(x, y) < params.max_epipolar_px).then_some(())?;
+        let rho = geometry.inverse_depth(x, y);
+        (rho > 0.95 * floor(x) - 0.01 && rho < 1.0 / NEAREST_M).then_some(rho)
+    };
+    let own = Image::from_fn_par(w, h, own_inverse_depth);
+    let own = own.data();
     let seeds: Vec<(usize, f64, f64)> =
         own.iter().enumerate().filter_map(|(i, r)| r.map(|rho| (i, rho, f64::from(1.0 - unc.data()[i])))).collect();
     let (gw, gh, cells) = fill(target, &seeds);
-    let filled = |x: [f64; 2]| between_centres(&cells, (gw, gh), CELL_PX, x);
+    let filled = BetweenCentres::new((gw, gh), CELL_PX, (w, h));
     FlowField::from_fn_par(w, h, |px, py| {
         let i = py * w + px;
-        let x = pixel(i);
-        let rho = own[i].unwrap_or_else(|| filled(x)).max(floor(x));
+        let x = [px as f64, py as f64];
+        let rho = own[i].unwrap_or_else(|| filled.at(&cells, px, py)).max(floor(x));
         geometry.project(x, rho).map_or(flow.data()[i], |q| [(q[0] - x[0]) as f32, (q[1] - x[1]) as f32])
     })
 }

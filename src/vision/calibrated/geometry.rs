@@ -79,6 +79,21 @@ pub struct PlanarPose {
 /// scale: there the floor is far, and its inverse depth poorly determined.
 const FLOOR_MIN_SINE: f64 = 0.1;
 
+/// Below this squared norm of its first two coordinates, an epipolar line is taken to be undefined (no
+/// baseline, or a pixel at the epipole).
+const MIN_LINE_NORM2: f64 = 1e-18;
+
+/// A match's epipolar residual over a grid of live positions ([`Geometry::residual_terms`]): each field
+/// holds the value at the grid's centre and its steps along x and y. At grid position `(i, j)` the
+/// squared distance is `d² / (lx² + ly²)` of the three affine values `v = v₀ + i·v_x + j·v_y` (the pose
+/// search's `TermBlocks` evaluates them).
+#[derive(Debug, Clone, Copy)]
+pub struct ResidualTerms {
+    pub(super) distance: [f64; 3],
+    pub(super) line_x: [f64; 3],
+    pub(super) line_y: [f64; 3],
+}
+
 /// A match: a live pixel and where it lies in the reference.
 pub type Match = ([f64; 2], [f64; 2]);
 
@@ -128,11 +143,36 @@ impl Geometry {
     /// lands at any depth, so that a pose search cannot slide onto the reference's own position for free.
     pub fn epipolar_distance(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
         let line = self.fundamental * homogeneous(x);
-        let norm = line[0].hypot(line[1]);
-        if norm > 1e-9 {
-            return line.dot(&homogeneous(y)).abs() / norm;
+        let norm2 = line[0] * line[0] + line[1] * line[1];
+        if norm2 > MIN_LINE_NORM2 {
+            return line.dot(&homogeneous(y)).abs() / norm2.sqrt();
         }
         self.project(x, 0.0).map_or(f64::INFINITY, |p| (p[0] - y[0]).hypot(p[1] - y[1]))
+    }
+
+    /// The match `x → y`'s epipolar residual as the live pose's position moves by `(i·step_x, j·step_y)`,
+    /// the yaw kept: the baseline `K t` is affine in the position and the line `K t × K R K⁻¹ x̃` is then
+    /// affine too, so a pose search evaluates a whole grid of positions from these nine numbers. `steps`
+    /// are [`Geometry::baseline_steps`].
+    pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> ResidualTerms {
+        let a = self.h_inf * homogeneous(x);
+        let lines = [self.kt.cross(&a), steps.0.cross(&a), steps.1.cross(&a)];
+        let y = homogeneous(y);
+        ResidualTerms { distance: lines.map(|l| l.dot(&y)), line_x: lines.map(|l| l[0]), line_y: lines.map(|l| l[1]) }
+    }
+
+    /// `K t`: how a live pixel moves in the reference per unit of inverse depth.
+    pub fn baseline(&self) -> Vector3<f64> {
+        self.kt
+    }
+
+    /// How the baseline `K t` moves when the live pose moves by `step_m` along the map's x and y axes (the
+    /// live camera's centre moves with it; the reference's does not).
+    pub fn baseline_steps(camera: &Camera, reference: PlanarPose, step_m: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let (r_ref, _) = camera.axes(reference);
+        let k = camera.intrinsic_matrix();
+        let along = |axis: Vector3<f64>| k * (r_ref * axis) * step_m;
+        (along(Vector3::x()), along(Vector3::y()))
     }
 
     /// The inverse depth that best explains the match `x → y` (least squares on the two projection

@@ -119,32 +119,39 @@ pub fn align(
 ) -> Refined {
     let mut al = first;
     let mut geo = Geometries::new(camera, poses, &al, params);
-    let mut guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
     let backward_guide = |al: &Alignment, geo: &Geometries| {
         let unc = uncertainty(reference, live, &al.backward, &al.flow, unc_params).ok()?;
         Some(geometric_flow(reference, &al.backward, &unc, &geo.backward, params))
     };
-    for _ in 1..params.passes {
-        let Some(backward_guide) = backward_guide(&al, &geo) else {
-            break;
-        };
-        let (flow, backward) = rayon::join(
-            || dense_flow_guided(live, reference, &[&guide], dis),
-            || dense_flow_guided(reference, live, &[&backward_guide], dis),
+    let mut pass = 1;
+    loop {
+        // The two directions' geometric flows are independent (and the fill is sequential): side by side.
+        let more = pass < params.passes;
+        let (guide, backward) = rayon::join(
+            || geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params),
+            || (more || with_uncertainty).then(|| backward_guide(&al, &geo)).flatten(),
         );
-        let Ok(forward_unc) = uncertainty(live, reference, &flow, &backward, unc_params) else {
-            break;
+        let next = backward.as_ref().filter(|_| more).and_then(|backward_guide| {
+            let (flow, backward) = rayon::join(
+                || dense_flow_guided(live, reference, &[&guide], dis),
+                || dense_flow_guided(reference, live, &[backward_guide], dis),
+            );
+            let forward_unc = uncertainty(live, reference, &flow, &backward, unc_params).ok()?;
+            Some(Alignment { flow, backward, uncertainty: forward_unc })
+        });
+        let Some(next) = next else {
+            let uncertainty = backward
+                .filter(|_| with_uncertainty)
+                .and_then(|backward| uncertainty(live, reference, &guide, &backward, unc_params).ok())
+                .map(|u| {
+                    GrayImage::from_fn_par(u.width(), u.height(), |x, y| u.get(x, y).max(al.uncertainty.get(x, y)))
+                });
+            return Refined { flow: guide, uncertainty, geometry: geo.forward };
         };
-        al = Alignment { flow, backward, uncertainty: forward_unc };
+        al = next;
         geo = Geometries::new(camera, poses, &al, params);
-        guide = geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params);
+        pass += 1;
     }
-    let uncertainty = with_uncertainty
-        .then(|| backward_guide(&al, &geo))
-        .flatten()
-        .and_then(|backward| uncertainty(live, reference, &guide, &backward, unc_params).ok())
-        .map(|u| GrayImage::from_fn_par(u.width(), u.height(), |x, y| u.get(x, y).max(al.uncertainty.get(x, y))));
-    Refined { flow: guide, uncertainty, geometry: geo.forward }
 }
 
 #[cfg(test)]

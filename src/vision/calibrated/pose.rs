@@ -4,9 +4,13 @@
 //! 0.5° per pose), which at a metre's depth is several pixels; the matches see the error, since with the
 //! right pose they lie on their epipolar lines. The cost is truncated (a wrong match costs at most `τ²`)
 //! and searched on grids rather than descended, because it has many local minima where DIS is wrong on a
-//! repeated texture.
+//! repeated texture. A grid holds some 14 000 poses, so its cost is evaluated from each match's residual
+//! as an affine function of the position ([`Geometry::residual_terms`]), eight matches at a time in `f32`,
+//! rather than from a geometry per pose.
 
 use rayon::prelude::*;
+
+use nalgebra::Vector3;
 
 use super::geometry::{Camera, Geometry, Match, PlanarPose};
 use crate::vision::GrayImage;
@@ -74,24 +78,104 @@ pub fn refine_pose(
         let n_xy = (stage.range_m / stage.step_m).round() as i32;
         let n_yaw = (stage.range_deg / stage.step_deg).round() as i32;
         let used: Vec<Match> = matches.iter().step_by(stage.match_stride).copied().collect();
-        let cost = |p: PlanarPose| {
-            let g = Geometry::new(camera, p, reference);
-            let fit: f64 = used.iter().map(|&(x, y)| g.epipolar_distance(x, y).powi(2).min(tau2)).sum();
-            let deviation = ((p.x - slam.x).powi(2) + (p.y - slam.y).powi(2)) / POSE_SIGMA_M.powi(2)
-                + ((p.yaw - slam.yaw) / sigma_yaw).powi(2);
-            fit + pose_prior * used.len() as f64 * tau2 * deviation
-        };
+        let steps = Geometry::baseline_steps(camera, reference, stage.step_m);
+        let prior_weight = pose_prior * used.len() as f64 * tau2;
+        // Per yaw, every position of the grid from the matches' residual terms (in the order of the
+        // positions' (k, i, j), so that equal costs pick the same pose as a plain loop would).
         best = (-n_yaw..=n_yaw)
             .into_par_iter()
-            .flat_map_iter(|k| (-n_xy..=n_xy).flat_map(move |i| (-n_xy..=n_xy).map(move |j| (k, i, j))))
-            .map(|(k, i, j)| PlanarPose {
-                x: centre.x + f64::from(i) * stage.step_m,
-                y: centre.y + f64::from(j) * stage.step_m,
-                yaw: centre.yaw + (f64::from(k) * stage.step_deg).to_radians(),
+            .flat_map_iter(|k| {
+                let yaw = centre.yaw + (f64::from(k) * stage.step_deg).to_radians();
+                let g = Geometry::new(camera, PlanarPose { yaw, ..centre }, reference);
+                let blocks = TermBlocks::new(&g, &used, &steps);
+                let used = &used;
+                (-n_xy..=n_xy).flat_map(move |i| (-n_xy..=n_xy).map(move |j| (i, j))).map(move |(i, j)| {
+                    let p = PlanarPose {
+                        x: centre.x + f64::from(i) * stage.step_m,
+                        y: centre.y + f64::from(j) * stage.step_m,
+                        yaw,
+                    };
+                    // Without a baseline there are no lines: the exact distances' own fallback.
+                    let fit = blocks.truncated_fit(f64::from(i), f64::from(j), tau2).unwrap_or_else(|| {
+                        let g = Geometry::new(camera, p, reference);
+                        used.iter().map(|&(x, y)| g.epipolar_distance(x, y).powi(2).min(tau2)).sum()
+                    });
+                    let deviation = ((p.x - slam.x).powi(2) + (p.y - slam.y).powi(2)) / POSE_SIGMA_M.powi(2)
+                        + ((p.yaw - slam.yaw) / sigma_yaw).powi(2);
+                    (fit + prior_weight * deviation, p)
+                })
             })
-            .map(|p| (cost(p), p))
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map_or(slam, |(_, p)| p);
     }
     best
 }
+
+/// Matches evaluated together by [`TermBlocks::truncated_fit`]: the lanes of a block are independent, so
+/// the compiler evaluates them in vector registers.
+const LANES: usize = 8;
+
+/// The matches' residual terms ([`Geometry::residual_terms`]) for one yaw, in blocks of [`LANES`]
+/// matches, field by field, in `f32`: the grid's inner loop. `f32` is ample for ranking poses: the
+/// affine values are formed from terms computed in `f64`, and a distance is off by about 1e-5 px.
+pub(super) struct TermBlocks {
+    /// Per block: `distance`, `line_x` and `line_y`, each as centre value, x step, y step; lane by lane.
+    blocks: Vec<[[f32; LANES]; 9]>,
+    /// The baseline `K t` at the grid's centre and its steps, to find the position without one.
+    baseline: [Vector3<f64>; 3],
+}
+
+impl TermBlocks {
+    /// The terms of `matches` under `g`, the geometry at the grid's centre position and one yaw, with the
+    /// grid's `steps` ([`Geometry::baseline_steps`]).
+    pub(super) fn new(g: &Geometry, matches: &[Match], steps: &(Vector3<f64>, Vector3<f64>)) -> Self {
+        let blocks = matches
+            .chunks(LANES)
+            .map(|chunk| {
+                // Padding lanes: no residual (d = 0) on a defined line (lx = 1).
+                let mut block = [[0.0f32; LANES]; 9];
+                block[3] = [1.0; LANES];
+                for (lane, &(x, y)) in chunk.iter().enumerate() {
+                    let t = g.residual_terms(x, y, steps);
+                    for (field, values) in [t.distance, t.line_x, t.line_y].iter().enumerate() {
+                        for (c, v) in values.iter().enumerate() {
+                            block[3 * field + c][lane] = *v as f32;
+                        }
+                    }
+                }
+                block
+            })
+            .collect();
+        Self { blocks, baseline: [g.baseline(), steps.0, steps.1] }
+    }
+
+    /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, summed in `f64` block by block; `None`
+    /// where the position has no baseline (the reference's own position), which has no epipolar lines. A
+    /// match whose own line is undefined (a pixel at the epipole) counts as an outlier, `τ²`.
+    pub(super) fn truncated_fit(&self, i: f64, j: f64, tau2: f64) -> Option<f64> {
+        let [kt, sx, sy] = &self.baseline;
+        if (kt + sx * i + sy * j).norm_squared() < MIN_BASELINE2 {
+            return None;
+        }
+        let (fi, fj, t2) = (i as f32, j as f32, tau2 as f32);
+        let fit = self
+            .blocks
+            .iter()
+            .map(|b| {
+                let mut sum = [0.0f32; LANES];
+                for (lane, s) in sum.iter_mut().enumerate() {
+                    let at = |f: usize| b[f][lane] + fi * b[f + 1][lane] + fj * b[f + 2][lane];
+                    let (d, lx, ly) = (at(0), at(3), at(6));
+                    // d² / n² against τ² without dividing the outliers (n² = 0 is an outlier too).
+                    let (d2, n2) = (d * d, lx * lx + ly * ly);
+                    *s = if d2 < t2 * n2 { d2 / n2 } else { t2 };
+                }
+                f64::from(sum.iter().sum::<f32>())
+            })
+            .sum();
+        Some(fit)
+    }
+}
+
+/// Below this squared norm of `K t` the live position is taken to be the reference's.
+const MIN_BASELINE2: f64 = 1e-18;

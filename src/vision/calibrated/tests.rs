@@ -48,6 +48,35 @@ fn the_geometry_is_the_simulators_camera() {
     assert_eq!(g.floor_inverse_depth([320.0, 0.0]), 0.0, "above the horizon the floor is at infinity");
 }
 
+/// The pose search's grid evaluation gives the truncated fit of the live pose moved across the grid: the
+/// same as building each moved pose's geometry, and no fit where that geometry has no baseline.
+#[test]
+fn the_pose_grid_fits_the_moved_poses_epipolar_distances() {
+    let step = 0.01;
+    let g = Geometry::new(&camera(), LIVE, REFERENCE);
+    let steps = Geometry::baseline_steps(&camera(), REFERENCE, step);
+    // Eleven matches (a block and a part), some far off their lines so that the truncation counts.
+    let matches: Vec<Match> = (0..11)
+        .map(|n| {
+            let x = [40.0 + 50.0 * f64::from(n), 60.0 + 37.0 * f64::from(n)];
+            (x, [x[0] + 9.0 + f64::from(n % 3), x[1] - 4.0 + 2.5 * f64::from(n % 4)])
+        })
+        .collect();
+    let blocks = pose::TermBlocks::new(&g, &matches, &steps);
+    for tau in [2.0, 1e6] {
+        for (i, j) in [(0, 0), (3, -7), (-10, 10), (12, 5)] {
+            let moved = PlanarPose { x: LIVE.x + f64::from(i) * step, y: LIVE.y + f64::from(j) * step, ..LIVE };
+            let exact = Geometry::new(&camera(), moved, REFERENCE);
+            let want: f64 = matches.iter().map(|&(x, y)| exact.epipolar_distance(x, y).powi(2).min(tau * tau)).sum();
+            let got = blocks.truncated_fit(f64::from(i), f64::from(j), tau * tau).unwrap();
+            assert!((got - want).abs() < 1e-4 * want.max(1.0), "τ {tau}, ({i}, {j}): {got} against {want}");
+        }
+    }
+    // Moved onto the reference's position: no baseline, no lines, no fit.
+    let (i, j) = ((REFERENCE.x - LIVE.x) / step, (REFERENCE.y - LIVE.y) / step);
+    assert_eq!(blocks.truncated_fit(i, j, 4.0), None);
+}
+
 /// Halving a frame halves the focal lengths and keeps the principal point on the same scene point.
 #[test]
 fn a_resized_camera_sees_the_same_scene() {
