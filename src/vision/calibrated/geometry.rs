@@ -150,6 +150,11 @@ impl Geometry {
         self.project(x, 0.0).map_or(f64::INFINITY, |p| (p[0] - y[0]).hypot(p[1] - y[1]))
     }
 
+    /// `Σ min(d², τ²)` of the matches' epipolar distances `d`: the pose search's cost of a pose.
+    pub fn truncated_fit(&self, matches: &[Match], tau2: f64) -> f64 {
+        matches.iter().map(|&(x, y)| self.epipolar_distance(x, y).powi(2).min(tau2)).sum()
+    }
+
     /// The match `x → y`'s epipolar residual as the live pose's position moves by `(i·step_x, j·step_y)`,
     /// the yaw kept: the baseline `K t` is affine in the position and the line `K t × K R K⁻¹ x̃` is then
     /// affine too, so a pose search evaluates a whole grid of positions from these nine numbers. `steps`

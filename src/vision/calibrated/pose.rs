@@ -80,8 +80,8 @@ pub fn refine_pose(
         let used: Vec<Match> = matches.iter().step_by(stage.match_stride).copied().collect();
         let steps = Geometry::baseline_steps(camera, reference, stage.step_m);
         let prior_weight = pose_prior * used.len() as f64 * tau2;
-        // Per yaw, every position of the grid from the matches' residual terms (in the order of the
-        // positions' (k, i, j), so that equal costs pick the same pose as a plain loop would).
+        // Per yaw, every position of the grid from the matches' residual terms, in the order of the
+        // positions' (k, i, j): of equal costs, the first.
         best = (-n_yaw..=n_yaw)
             .into_par_iter()
             .flat_map_iter(|k| {
@@ -96,10 +96,9 @@ pub fn refine_pose(
                         yaw,
                     };
                     // Without a baseline there are no lines: the exact distances' own fallback.
-                    let fit = blocks.truncated_fit(f64::from(i), f64::from(j), tau2).unwrap_or_else(|| {
-                        let g = Geometry::new(camera, p, reference);
-                        used.iter().map(|&(x, y)| g.epipolar_distance(x, y).powi(2).min(tau2)).sum()
-                    });
+                    let fit = blocks
+                        .truncated_fit(f64::from(i), f64::from(j), tau2)
+                        .unwrap_or_else(|| Geometry::new(camera, p, reference).truncated_fit(used, tau2));
                     let deviation = ((p.x - slam.x).powi(2) + (p.y - slam.y).powi(2)) / POSE_SIGMA_M.powi(2)
                         + ((p.yaw - slam.yaw) / sigma_yaw).powi(2);
                     (fit + prior_weight * deviation, p)
@@ -151,7 +150,8 @@ impl TermBlocks {
 
     /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, summed in `f64` block by block; `None`
     /// where the position has no baseline (the reference's own position), which has no epipolar lines. A
-    /// match whose own line is undefined (a pixel at the epipole) counts as an outlier, `τ²`.
+    /// match whose own line is undefined (a pixel at the epipole) counts as an outlier, `τ²`, where
+    /// [`Geometry::epipolar_distance`] would measure it to the point at infinite depth.
     pub(super) fn truncated_fit(&self, i: f64, j: f64, tau2: f64) -> Option<f64> {
         let [kt, sx, sy] = &self.baseline;
         if (kt + sx * i + sy * j).norm_squared() < MIN_BASELINE2 {
@@ -177,5 +177,6 @@ impl TermBlocks {
     }
 }
 
-/// Below this squared norm of `K t` the live position is taken to be the reference's.
+/// Below this squared norm of `K t` (pixels · metres) the live position is taken to be the reference's:
+/// within about 1e-12 m of it.
 const MIN_BASELINE2: f64 = 1e-18;

@@ -67,7 +67,7 @@ fn the_pose_grid_fits_the_moved_poses_epipolar_distances() {
         for (i, j) in [(0, 0), (3, -7), (-10, 10), (12, 5)] {
             let moved = PlanarPose { x: LIVE.x + f64::from(i) * step, y: LIVE.y + f64::from(j) * step, ..LIVE };
             let exact = Geometry::new(&camera(), moved, REFERENCE);
-            let want: f64 = matches.iter().map(|&(x, y)| exact.epipolar_distance(x, y).powi(2).min(tau * tau)).sum();
+            let want = exact.truncated_fit(&matches, tau * tau);
             let got = blocks.truncated_fit(f64::from(i), f64::from(j), tau * tau).unwrap();
             assert!((got - want).abs() < 1e-4 * want.max(1.0), "τ {tau}, ({i}, {j}): {got} against {want}");
         }
