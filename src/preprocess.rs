@@ -235,10 +235,9 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
             let matched = paired.sequence.iter().position(|id| *id == paired.matched).unwrap_or(0);
             let live = vision_rgb(&dataset.rgb(frame)?)?;
             let reference = vision_rgb(&dataset.rgb(ref_frame)?)?;
-            let views = match camera {
-                Some(camera) => Some(Views { camera, live: pose, reference: slam_pose(ref_frame)? }),
-                None => None,
-            };
+            let views = camera
+                .map(|camera| slam_pose(ref_frame).map(|reference| Views { camera, live: pose, reference }))
+                .transpose()?;
             let settings = Settings { matched, views, ..settings };
             let prepared = prepare(
                 descriptor,

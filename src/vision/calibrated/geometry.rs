@@ -83,17 +83,6 @@ const FLOOR_MIN_SINE: f64 = 0.1;
 /// baseline, or a pixel at the epipole).
 const MIN_LINE_NORM2: f64 = 1e-18;
 
-/// A match's epipolar residual over a grid of live positions ([`Geometry::residual_terms`]): each field
-/// holds the value at the grid's centre and its steps along x and y. At grid position `(i, j)` the
-/// squared distance is `d² / (lx² + ly²)` of the three affine values `v = v₀ + i·v_x + j·v_y` (the pose
-/// search's `TermBlocks` evaluates them).
-#[derive(Debug, Clone, Copy)]
-pub struct ResidualTerms {
-    pub(super) distance: [f64; 3],
-    pub(super) line_x: [f64; 3],
-    pub(super) line_y: [f64; 3],
-}
-
 /// A match: a live pixel and where it lies in the reference.
 pub type Match = ([f64; 2], [f64; 2]);
 
@@ -157,13 +146,16 @@ impl Geometry {
 
     /// The match `x → y`'s epipolar residual as the live pose's position moves by `(i·step_x, j·step_y)`,
     /// the yaw kept: the baseline `K t` is affine in the position and the line `K t × K R K⁻¹ x̃` is then
-    /// affine too, so a pose search evaluates a whole grid of positions from these nine numbers. `steps`
-    /// are [`Geometry::baseline_steps`].
-    pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> ResidualTerms {
+    /// affine too, so a pose search evaluates a whole grid of positions from these nine numbers. They are
+    /// `d`, `lx` and `ly`, each as its value here and its steps along x and y; at `(i, j)` the squared
+    /// distance is `d² / (lx² + ly²)` of the affine values `v₀ + i·v_x + j·v_y`. `steps` are
+    /// [`Geometry::baseline_steps`].
+    pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> [f64; 9] {
         let a = self.h_inf * homogeneous(x);
         let lines = [self.kt.cross(&a), steps.0.cross(&a), steps.1.cross(&a)];
         let y = homogeneous(y);
-        ResidualTerms { distance: lines.map(|l| l.dot(&y)), line_x: lines.map(|l| l[0]), line_y: lines.map(|l| l[1]) }
+        let [d, lx, ly] = [lines.map(|l| l.dot(&y)), lines.map(|l| l[0]), lines.map(|l| l[1])];
+        [d[0], d[1], d[2], lx[0], lx[1], lx[2], ly[0], ly[1], ly[2]]
     }
 
     /// `K t`: how a live pixel moves in the reference per unit of inverse depth.

@@ -118,7 +118,7 @@ const LANES: usize = 8;
 /// matches, field by field, in `f32`: the grid's inner loop. `f32` is ample for ranking poses: the
 /// affine values are formed from terms computed in `f64`, and a distance is off by about 1e-5 px.
 pub(super) struct TermBlocks {
-    /// Per block: `distance`, `line_x` and `line_y`, each as centre value, x step, y step; lane by lane.
+    /// Per block, the nine terms of [`Geometry::residual_terms`], each lane by lane.
     blocks: Vec<[[f32; LANES]; 9]>,
     /// The baseline `K t` at the grid's centre and its steps, to find the position without one.
     baseline: [Vector3<f64>; 3],
@@ -135,11 +135,8 @@ impl TermBlocks {
                 let mut block = [[0.0f32; LANES]; 9];
                 block[3] = [1.0; LANES];
                 for (lane, &(x, y)) in chunk.iter().enumerate() {
-                    let t = g.residual_terms(x, y, steps);
-                    for (field, values) in [t.distance, t.line_x, t.line_y].iter().enumerate() {
-                        for (c, v) in values.iter().enumerate() {
-                            block[3 * field + c][lane] = *v as f32;
-                        }
+                    for (field, v) in g.residual_terms(x, y, steps).into_iter().enumerate() {
+                        block[field][lane] = v as f32;
                     }
                 }
                 block
