@@ -19,7 +19,7 @@
 use super::VisionError;
 use super::filter::{box_blur, sobel};
 use super::flow::{DisParams, FlowField, dense_flow};
-use super::image::{GrayImage, Image};
+use super::image::{GrayImage, Image, Mask};
 use super::ransac::Homography;
 use super::warp::warp;
 
@@ -45,23 +45,26 @@ impl Default for UncertaintyParams {
 
 /// `|f(x) + b(x + f(x))|` per target pixel, `INFINITY` where `x + f(x)` leaves the backward field.
 pub fn forward_backward_error(forward: &FlowField, backward: &FlowField) -> GrayImage {
-    GrayImage::from_fn_par(forward.width(), forward.height(), |x, y| {
-        let f = forward.get(x, y);
-        match backward.sample(x as f32 + f[0], y as f32 + f[1]) {
-            Some(b) => ((f[0] + b[0]).powi(2) + (f[1] + b[1]).powi(2)).sqrt(),
-            None => f32::INFINITY,
-        }
-    })
+    GrayImage::from_fn_par(forward.width(), forward.height(), |x, y| forward_backward_error_at(forward, backward, x, y))
+}
+
+/// [`forward_backward_error`] at one pixel.
+fn forward_backward_error_at(forward: &FlowField, backward: &FlowField, x: usize, y: usize) -> f32 {
+    let f = forward.get(x, y);
+    match backward.sample(x as f32 + f[0], y as f32 + f[1]) {
+        Some(b) => ((f[0] + b[0]).powi(2) + (f[1] + b[1]).powi(2)).sqrt(),
+        None => f32::INFINITY,
+    }
 }
 
 /// Window-averaged absolute difference between the target and the warped source, each with its local mean
-/// removed; `INFINITY` where the warp is invalid.
+/// removed, and where the warp is valid (the residual means nothing elsewhere).
 pub fn photometric_residual(
     target: &GrayImage,
     source: &GrayImage,
     flow: &FlowField,
     radius: usize,
-) -> Result<GrayImage, VisionError> {
+) -> Result<(GrayImage, Mask), VisionError> {
     if (target.width(), target.height()) != (flow.width(), flow.height()) {
         return Err(VisionError::SizeMismatch {
             a: (target.width(), target.height()),
@@ -73,13 +76,12 @@ pub fn photometric_residual(
     let diff = Image::from_fn_par(target.width(), target.height(), |x, y| {
         ((warped.image.get(x, y) - wm.get(x, y)) - (target.get(x, y) - tm.get(x, y))).abs()
     });
-    let r = box_blur(&diff, radius);
-    Ok(Image::from_fn_par(target.width(), target.height(), |x, y| {
-        if warped.valid.get(x, y) { r.get(x, y) } else { f32::INFINITY }
-    }))
+    Ok((box_blur(&diff, radius), warped.valid))
 }
 
 /// Uncertainty per target pixel from the forward (target → source) and backward (source → target) flows.
+/// The consistency error is taken per pixel in the same pass as the combination (one image fewer to
+/// write and read: this runs several times per detection on a site with a camera).
 pub fn uncertainty(
     target: &GrayImage,
     source: &GrayImage,
@@ -87,16 +89,15 @@ pub fn uncertainty(
     backward: &FlowField,
     params: &UncertaintyParams,
 ) -> Result<GrayImage, VisionError> {
-    let fb = forward_backward_error(forward, backward);
-    let res = photometric_residual(target, source, forward, params.window_radius)?;
+    let (res, valid) = photometric_residual(target, source, forward, params.window_radius)?;
     let texture = (params.tau_texture > 0.0).then(|| {
         let (gx, gy) = sobel(target);
         let mag = Image::from_fn_par(target.width(), target.height(), |x, y| gx.get(x, y).hypot(gy.get(x, y)));
         box_blur(&mag, params.window_radius)
     });
     Ok(Image::from_fn_par(target.width(), target.height(), |x, y| {
-        let (e, r) = (fb.get(x, y), res.get(x, y));
-        if !e.is_finite() || !r.is_finite() {
+        let (e, r) = (forward_backward_error_at(forward, backward, x, y), res.get(x, y));
+        if !valid.get(x, y) || !e.is_finite() || !r.is_finite() {
             return 1.0;
         }
         let textured = texture.as_ref().map_or(1.0, |t| 1.0 - (-(t.get(x, y) / params.tau_texture).powi(2)).exp());

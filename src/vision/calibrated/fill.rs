@@ -79,7 +79,7 @@ impl Level {
         up
     }
 
-    /// `sweeps` of SOR (ω = 1.9) from `rho`: seeded cells are held to their seeds' mean with a weight of
+    /// `sweeps` of SOR ([`OMEGA`]) from `rho`: seeded cells are held to their seeds' mean with a weight of
     /// 4 Σw, and every cell relaxes towards its four neighbours, each coupled by `exp(−|ΔI| / σ)` of the
     /// cells' mean intensity.
     fn relax(&self, rho: &mut [f64], sweeps: usize) {
@@ -87,29 +87,22 @@ impl Level {
         let intensity: Vec<f32> = self.intensity_sum.iter().zip(&self.pixels).map(|(s, p)| s / p.max(1.0)).collect();
         let coupling =
             |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
-        // Each cell's neighbours (left, right, up, down) and their couplings, computed once for all sweeps.
-        let neighbours: Vec<[(usize, f64); 4]> = (0..n)
+        let cells: Vec<Relaxation> = (0..n)
             .map(|c| {
                 let (x, y) = (c % gw, c / gw);
                 let link = |ok: bool, m: usize| if ok { (m, coupling(c, m)) } else { (c, 0.0) };
-                [
+                let links = [
                     link(x > 0, c.wrapping_sub(1)),
                     link(x + 1 < gw, c + 1),
                     link(y > 0, c.wrapping_sub(gw)),
                     link(y + 1 < self.height, c + gw),
-                ]
+                ];
+                Relaxation::new(4.0 * self.seed_sum[c], 4.0 * self.seed_weight[c], links)
             })
             .collect();
         for _ in 0..sweeps {
-            for c in 0..n {
-                let (mut num, mut den) = (4.0 * self.seed_sum[c], 4.0 * self.seed_weight[c]);
-                for &(m, k) in &neighbours[c] {
-                    num += k * rho[m];
-                    den += k;
-                }
-                if den > 0.0 {
-                    rho[c] += 1.9 * (num / den - rho[c]);
-                }
+            for (c, cell) in cells.iter().enumerate() {
+                rho[c] = cell.update(rho, c);
             }
         }
     }
@@ -118,6 +111,45 @@ impl Level {
     /// coarse cells' centres.
     fn prolong(&self, coarse: &Level, rho: &[f64]) -> Vec<f64> {
         BetweenCentres::new((coarse.width, coarse.height), 2, (self.width, self.height)).all(rho)
+    }
+}
+
+/// Over-relaxation factor of the fill's SOR sweeps.
+const OMEGA: f64 = 1.9;
+
+/// One cell's SOR update, `ρ ← (1 − ω) ρ + ω (a + Σ k_i ρ_i) / (w + Σ k_i)` for its seeds' weighted sum `a`
+/// and weight `w` and its neighbours' couplings `k_i`, with `ω` and the division folded into the
+/// coefficients once for all sweeps: a division in the sweep's dependency chain (each cell waits for its
+/// left neighbour's new value) made the sweeps several times slower.
+struct Relaxation {
+    /// `ω a / d` for the denominator `d`.
+    anchor: f64,
+    /// `ω k_i / d`, for the left, right, upper and lower neighbour.
+    weights: [f64; 4],
+    neighbours: [usize; 4],
+}
+
+impl Relaxation {
+    fn new(seed_sum: f64, seed_weight: f64, links: [(usize, f64); 4]) -> Self {
+        let den = seed_weight + links.iter().map(|l| l.1).sum::<f64>();
+        // A cell with neither seeds nor neighbours (a one-cell level without seeds) keeps its value: its
+        // one "neighbour" is itself.
+        if den <= 0.0 {
+            return Self { anchor: 0.0, weights: [OMEGA, 0.0, 0.0, 0.0], neighbours: [links[0].0; 4] };
+        }
+        Self {
+            anchor: OMEGA * seed_sum / den,
+            weights: links.map(|l| OMEGA * l.1 / den),
+            neighbours: links.map(|l| l.0),
+        }
+    }
+
+    /// The cell's new value from its own `rho[c]` and its neighbours'; the left neighbour, updated just
+    /// before in the sweep, is added last so that the rest need not wait for it.
+    fn update(&self, rho: &[f64], c: usize) -> f64 {
+        let ([left, right, up, down], [kl, kr, ku, kd]) = (self.neighbours, self.weights);
+        let rest = (1.0 - OMEGA) * rho[c] + self.anchor + kr * rho[right] + ku * rho[up] + kd * rho[down];
+        rest + kl * rho[left]
     }
 }
 
@@ -239,4 +271,68 @@ pub fn geometric_flow(
         let rho = own[i].unwrap_or_else(|| filled.at(&cells, px, py)).max(floor(x));
         geometry.project(x, rho).map_or(flow.data()[i], |q| [(q[0] - x[0]) as f32, (q[1] - x[1]) as f32])
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+
+    /// A level of `w × h` cells with intensities that make some couplings weak (an edge down the middle)
+    /// and a few seeds.
+    fn level(w: usize, h: usize, seeds: &[(usize, f64, f64)]) -> Level {
+        let mut level = Level::empty(w, h);
+        for c in 0..w * h {
+            let x = c % w;
+            level.pixels[c] = 16.0;
+            level.intensity_sum[c] = 16.0 * if x < w / 2 { 0.3 } else { 0.34 + 0.002 * (c / w) as f32 };
+        }
+        for &(c, rho, weight) in seeds {
+            level.seed_sum[c] += rho * weight;
+            level.seed_weight[c] += weight;
+        }
+        level
+    }
+
+    /// The sweeps converge to the fill's linear system itself, `(4 w_c + Σ k) ρ_c − Σ k ρ_m = 4 a_c` for
+    /// every cell (seeds' weighted sum `a_c` and weight `w_c`, couplings `k` to the four neighbours),
+    /// solved here directly: the coefficients folded for speed still mean that system.
+    #[test]
+    fn the_sweeps_solve_the_fills_linear_system() {
+        let (w, h) = (7, 5);
+        let seeds = [(3, 0.8, 0.9), (9, 0.25, 0.5), (30, 0.5, 1.0), (24, 0.6, 0.2)];
+        let level = level(w, h, &seeds);
+        let n = w * h;
+        let intensity: Vec<f32> = level.intensity_sum.iter().zip(&level.pixels).map(|(s, p)| s / p).collect();
+        let coupling =
+            |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
+        let (mut a, mut b) = (DMatrix::<f64>::zeros(n, n), DVector::<f64>::zeros(n));
+        for c in 0..n {
+            let (x, y) = (c % w, c / w);
+            a[(c, c)] = 4.0 * level.seed_weight[c];
+            b[c] = 4.0 * level.seed_sum[c];
+            let neighbours =
+                [(x > 0, c.wrapping_sub(1)), (x + 1 < w, c + 1), (y > 0, c.wrapping_sub(w)), (y + 1 < h, c + w)];
+            for (_, m) in neighbours.into_iter().filter(|(inside, _)| *inside) {
+                let k = coupling(c, m);
+                a[(c, c)] += k;
+                a[(c, m)] -= k;
+            }
+        }
+        let want = a.lu().solve(&b).expect("a seeded fill has one solution");
+        let mut rho = vec![0.0; n];
+        level.relax(&mut rho, 2000);
+        for c in 0..n {
+            assert!((rho[c] - want[c]).abs() < 1e-9, "cell {c}: {} against {}", rho[c], want[c]);
+        }
+        assert!(rho.iter().all(|r| (0.25..=0.8).contains(r)), "a harmonic fill stays within its seeds");
+    }
+
+    /// A one-cell level without seeds has nothing to relax towards and keeps its start.
+    #[test]
+    fn a_lone_unseeded_cell_keeps_its_value() {
+        let mut rho = vec![0.7];
+        level(1, 1, &[]).relax(&mut rho, 10);
+        assert_eq!(rho, vec![0.7]);
+    }
 }

@@ -32,6 +32,8 @@ use fill::geometric_flow;
 #[derive(Debug, Clone, Copy)]
 pub struct CalibratedParams {
     /// DIS passes in all (the first is the caller's); each later one is guided by the geometric flow.
+    /// Two by default: a third was as accurate on five flow sets (better on two, worse on one) and cost
+    /// the refinement a third more time (`docs/results.md`, twenty-second session).
     pub passes: usize,
     /// Weight of the SLAM-noise prior against the matches (0 = none); see [`refine_pose`].
     pub pose_prior: f64,
@@ -49,7 +51,7 @@ pub struct CalibratedParams {
 impl Default for CalibratedParams {
     fn default() -> Self {
         Self {
-            passes: 3,
+            passes: 2,
             pose_prior: 0.02,
             floor: true,
             exact_poses: false,
@@ -118,18 +120,22 @@ pub fn align(
     with_uncertainty: bool,
 ) -> Refined {
     let mut al = first;
-    let mut geo = Geometries::new(camera, poses, &al, params);
-    let backward_guide = |al: &Alignment, geo: &Geometries| {
-        let unc = uncertainty(reference, live, &al.backward, &al.flow, unc_params).ok()?;
-        Some(geometric_flow(reference, &al.backward, &unc, &geo.backward, params))
-    };
     let mut pass = 1;
     loop {
-        // The two directions' geometric flows are independent (and the fill is sequential): side by side.
         let more = pass < params.passes;
+        // The pose search and the backward uncertainty (which the backward fill weights its seeds by) both
+        // need only this pass's DIS, and the two directions' geometric flows (each with a sequential fill)
+        // are independent: each pair side by side.
+        let (geo, backward_unc) = rayon::join(
+            || Geometries::new(camera, poses, &al, params),
+            || {
+                (more || with_uncertainty)
+                    .then(|| uncertainty(reference, live, &al.backward, &al.flow, unc_params).ok())
+            },
+        );
         let (guide, backward) = rayon::join(
             || geometric_flow(live, &al.flow, &al.uncertainty, &geo.forward, params),
-            || (more || with_uncertainty).then(|| backward_guide(&al, &geo)).flatten(),
+            || backward_unc.flatten().map(|unc| geometric_flow(reference, &al.backward, &unc, &geo.backward, params)),
         );
         let next = backward.as_ref().filter(|_| more).and_then(|backward_guide| {
             let (flow, backward) = rayon::join(
@@ -149,7 +155,6 @@ pub fn align(
             return Refined { flow: guide, uncertainty, geometry: geo.forward };
         };
         al = next;
-        geo = Geometries::new(camera, poses, &al, params);
         pass += 1;
     }
 }
