@@ -11,7 +11,7 @@
 //! ```text
 //! cargo run --release --example flow_eval -- --generate /tmp/vd_sim [--frames 4] [--reference-spacing 0.05] [--seed 7]
 //! cargo run --release --example flow_eval -- --data /tmp/vd_sim [--prior none|plane|floor|refit|descriptors|oracle] [--variational 5] [--max 3]
-//! cargo run --release --example flow_eval -- --data /tmp/vd_sim --prior descriptors --calibrated slam|true [--passes 3] [--pose-prior 0.02] [--floor 0|1]
+//! cargo run --release --example flow_eval -- --data /tmp/vd_sim --prior descriptors --calibrated slam|true [--passes 2] [--pose-prior 0.02] [--floor 0|1]
 //! ```
 //!
 //! `--calibrated` evaluates the stage 1 of `vision::calibrated`, which knows the dataset's camera

@@ -79,25 +79,28 @@ impl Level {
         up
     }
 
+    /// Each cell's mean intensity.
+    fn mean_intensities(&self) -> Vec<f32> {
+        self.intensity_sum.iter().zip(&self.pixels).map(|(s, p)| s / p.max(1.0)).collect()
+    }
+
     /// `sweeps` of SOR ([`OMEGA`]) from `rho`: seeded cells are held to their seeds' mean with a weight of
     /// 4 Σw, and every cell relaxes towards its four neighbours, each coupled by `exp(−|ΔI| / σ)` of the
     /// cells' mean intensity.
     fn relax(&self, rho: &mut [f64], sweeps: usize) {
         let (gw, n) = (self.width, self.width * self.height);
-        let intensity: Vec<f32> = self.intensity_sum.iter().zip(&self.pixels).map(|(s, p)| s / p.max(1.0)).collect();
-        let coupling =
-            |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
+        let intensity = self.mean_intensities();
         let cells: Vec<Relaxation> = (0..n)
             .map(|c| {
                 let (x, y) = (c % gw, c / gw);
-                let link = |ok: bool, m: usize| if ok { (m, coupling(c, m)) } else { (c, 0.0) };
+                let link = |ok: bool, m: usize| if ok { (m, coupling(&intensity, c, m)) } else { (c, 0.0) };
                 let links = [
                     link(x > 0, c.wrapping_sub(1)),
                     link(x + 1 < gw, c + 1),
                     link(y > 0, c.wrapping_sub(gw)),
                     link(y + 1 < self.height, c + gw),
                 ];
-                Relaxation::new(4.0 * self.seed_sum[c], 4.0 * self.seed_weight[c], links)
+                Relaxation::new(self.seed_sum[c], self.seed_weight[c], links)
             })
             .collect();
         for _ in 0..sweeps {
@@ -117,12 +120,20 @@ impl Level {
 /// Over-relaxation factor of the fill's SOR sweeps.
 const OMEGA: f64 = 1.9;
 
-/// One cell's SOR update, `ρ ← (1 − ω) ρ + ω (a + Σ k_i ρ_i) / (w + Σ k_i)` for its seeds' weighted sum `a`
-/// and weight `w` and its neighbours' couplings `k_i`, with `ω` and the division folded into the
+/// The fill's coupling between cells `a` and `b` of mean intensities `intensity`: `exp(−|ΔI| / σ)`, never
+/// quite zero so that every cell is connected.
+fn coupling(intensity: &[f32], a: usize, b: usize) -> f64 {
+    f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4
+}
+
+/// One cell's SOR update, `ρ ← (1 − ω) ρ + ω (4a + Σ k_i ρ_i) / (4w + Σ k_i)` for its seeds' weighted sum
+/// `a` and weight `w` and its neighbours' couplings `k_i`, with `ω` and the division folded into the
 /// coefficients once for all sweeps: a division in the sweep's dependency chain (each cell waits for its
-/// left neighbour's new value) made the sweeps several times slower.
+/// left neighbour's new value) made the sweeps twice as slow.
 struct Relaxation {
-    /// `ω a / d` for the denominator `d`.
+    /// `1 − ω`, or 1 for a cell with nothing to relax towards.
+    own: f64,
+    /// `ω 4a / d` for the denominator `d`.
     anchor: f64,
     /// `ω k_i / d`, for the left, right, upper and lower neighbour.
     weights: [f64; 4],
@@ -130,17 +141,22 @@ struct Relaxation {
 }
 
 impl Relaxation {
+    /// From the cell's seeds' weighted sum and weight and its `(neighbour, coupling)` links (a coupling
+    /// of 0 where there is no neighbour).
     fn new(seed_sum: f64, seed_weight: f64, links: [(usize, f64); 4]) -> Self {
-        let den = seed_weight + links.iter().map(|l| l.1).sum::<f64>();
-        // A cell with neither seeds nor neighbours (a one-cell level without seeds) keeps its value: its
-        // one "neighbour" is itself.
-        if den <= 0.0 {
-            return Self { anchor: 0.0, weights: [OMEGA, 0.0, 0.0, 0.0], neighbours: [links[0].0; 4] };
-        }
-        Self {
-            anchor: OMEGA * seed_sum / den,
-            weights: links.map(|l| OMEGA * l.1 / den),
-            neighbours: links.map(|l| l.0),
+        let den = 4.0 * seed_weight + links.iter().map(|l| l.1).sum::<f64>();
+        let neighbours = links.map(|l| l.0);
+        if den > 0.0 {
+            Self {
+                own: 1.0 - OMEGA,
+                anchor: OMEGA * 4.0 * seed_sum / den,
+                weights: links.map(|l| OMEGA * l.1 / den),
+                neighbours,
+            }
+        } else {
+            // Neither seeds nor neighbours (a one-cell level without seeds), or a NaN: the cell keeps
+            // its value.
+            Self { own: 1.0, anchor: 0.0, weights: [0.0; 4], neighbours }
         }
     }
 
@@ -148,7 +164,7 @@ impl Relaxation {
     /// before in the sweep, is added last so that the rest need not wait for it.
     fn update(&self, rho: &[f64], c: usize) -> f64 {
         let ([left, right, up, down], [kl, kr, ku, kd]) = (self.neighbours, self.weights);
-        let rest = (1.0 - OMEGA) * rho[c] + self.anchor + kr * rho[right] + ku * rho[up] + kd * rho[down];
+        let rest = self.own * rho[c] + self.anchor + kr * rho[right] + ku * rho[up] + kd * rho[down];
         rest + kl * rho[left]
     }
 }
@@ -303,9 +319,8 @@ mod tests {
         let seeds = [(3, 0.8, 0.9), (9, 0.25, 0.5), (30, 0.5, 1.0), (24, 0.6, 0.2)];
         let level = level(w, h, &seeds);
         let n = w * h;
-        let intensity: Vec<f32> = level.intensity_sum.iter().zip(&level.pixels).map(|(s, p)| s / p).collect();
-        let coupling =
-            |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
+        let intensity = level.mean_intensities();
+        |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
         let (mut a, mut b) = (DMatrix::<f64>::zeros(n, n), DVector::<f64>::zeros(n));
         for c in 0..n {
             let (x, y) = (c % w, c / w);
@@ -314,7 +329,7 @@ mod tests {
             let neighbours =
                 [(x > 0, c.wrapping_sub(1)), (x + 1 < w, c + 1), (y > 0, c.wrapping_sub(w)), (y + 1 < h, c + w)];
             for (_, m) in neighbours.into_iter().filter(|(inside, _)| *inside) {
-                let k = coupling(c, m);
+                let k = coupling(&intensity, c, m);
                 a[(c, c)] += k;
                 a[(c, m)] -= k;
             }
@@ -328,11 +343,13 @@ mod tests {
         assert!(rho.iter().all(|r| (0.25..=0.8).contains(r)), "a harmonic fill stays within its seeds");
     }
 
-    /// A one-cell level without seeds has nothing to relax towards and keeps its start.
+    /// A one-cell level without seeds has nothing to relax towards and keeps its start exactly.
     #[test]
     fn a_lone_unseeded_cell_keeps_its_value() {
-        let mut rho = vec![0.7];
-        level(1, 1, &[]).relax(&mut rho, 10);
-        assert_eq!(rho, vec![0.7]);
+        for start in [0.7, -3.3, 1.0 / 3.0, 4.1e-7] {
+            let mut rho = vec![start];
+            level(1, 1, &[]).relax(&mut rho, 10);
+            assert_eq!(rho, vec![start]);
+        }
     }
 }

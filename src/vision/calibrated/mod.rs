@@ -13,8 +13,8 @@
 //! 3. runs DIS again in both directions, guided by that geometric flow
 //!    ([`crate::vision::flow::dense_flow_guided`]), and repeats 1–2 on the new matches.
 //!
-//! The last geometric flow is the result. Measured in `docs/results.md` (nineteenth and twentieth
-//! sessions) with `examples/flow_eval --calibrated`.
+//! The last geometric flow is the result. Measured in `docs/results.md` (nineteenth, twentieth and
+//! twenty-second sessions) with `examples/flow_eval --calibrated`.
 
 mod fill;
 pub mod geometry;
@@ -32,8 +32,10 @@ use fill::geometric_flow;
 #[derive(Debug, Clone, Copy)]
 pub struct CalibratedParams {
     /// DIS passes in all (the first is the caller's); each later one is guided by the geometric flow.
-    /// Two by default: a third was as accurate on five flow sets (better on two, worse on one) and cost
-    /// the refinement a third more time (`docs/results.md`, twenty-second session).
+    /// Two by default: on five flow sets a third lowered the median error on three (by 0.03–0.29 px) and
+    /// raised it on one (by 1.1 px), both met 1.5 px on the same four, the detector's F1 was the same to
+    /// 0.004, and the third took stage 1 from 0.18 to 0.26 s per frame (`docs/results.md`, twenty-second
+    /// session).
     pub passes: usize,
     /// Weight of the SLAM-noise prior against the matches (0 = none); see [`refine_pose`].
     pub pose_prior: f64,
