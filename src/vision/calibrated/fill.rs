@@ -320,7 +320,6 @@ mod tests {
         let level = level(w, h, &seeds);
         let n = w * h;
         let intensity = level.mean_intensities();
-        |a: usize, b: usize| f64::from((-(intensity[a] - intensity[b]).abs() / FILL_EDGE_SIGMA).exp()) + 1e-4;
         let (mut a, mut b) = (DMatrix::<f64>::zeros(n, n), DVector::<f64>::zeros(n));
         for c in 0..n {
             let (x, y) = (c % w, c / w);
