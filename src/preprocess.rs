@@ -207,7 +207,12 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         attention: config.attention.params(),
         views: None,
     };
-    let camera = args.camera.then(|| dataset.manifest.camera.site_camera());
+    // The data set's camera, checked as a site's camera is when a site is created with it.
+    let camera = args
+        .camera
+        .then(|| dataset.manifest.camera.site_camera().validate())
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--camera: the data set's {e}"))?;
     let mut frames = Vec::new();
     let mut unpaired = HashMap::new();
     let started = Instant::now();

@@ -640,6 +640,38 @@ async fn preprocess_writes_what_the_service_computes() {
     server.stop().await;
 }
 
+/// `changedet preprocess --camera` checks the data set's camera as site creation checks a site's, and
+/// refuses one that a site would refuse, naming the field, before it writes anything.
+#[test]
+fn preprocess_refuses_a_data_set_camera_that_a_site_would_refuse() {
+    let ds = &dataset().1;
+    // The same data set, but for a camera with a negative focal length: its manifest rewritten beside
+    // links to the original's domain folders.
+    let data = tempfile::tempdir().unwrap();
+    let mut manifest: Value = serde_json::from_slice(&std::fs::read(ds.root.join("manifest.json")).unwrap()).unwrap();
+    manifest["camera"]["intrinsics"]["fx"] = json!(-512.0);
+    std::fs::write(data.path().join("manifest.json"), manifest.to_string()).unwrap();
+    for entry in std::fs::read_dir(&ds.root).unwrap() {
+        let entry = entry.unwrap();
+        if entry.file_name() != "manifest.json" {
+            std::os::unix::fs::symlink(entry.path(), data.path().join(entry.file_name())).unwrap();
+        }
+    }
+    let out = tempfile::tempdir().unwrap();
+    let args = |camera| changedet::preprocess::PreprocessArgs {
+        data: data.path().to_path_buf(),
+        out: out.path().to_path_buf(),
+        domains: vec![DOMAIN],
+        sequence_half_length: Some(1),
+        config: None,
+        overwrite: false,
+        camera,
+    };
+    let error = changedet::preprocess::run(&args(true)).unwrap_err().to_string();
+    assert!(error.contains("--camera: the data set's camera.fx: must be in [64, 64000] pixels, got -512"), "{error}");
+    assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 0, "nothing is written");
+}
+
 /// `changedet preprocess --camera` warps with the two-view geometry, as the service does on a site with a
 /// camera: on the unchanged pixels, the reference it writes is nearer the reference warped by the true flow
 /// (the simulator's depth and true poses) than the plain warp is.
