@@ -58,7 +58,8 @@ fn forward_backward_error_at(forward: &FlowField, backward: &FlowField, x: usize
 }
 
 /// Window-averaged absolute difference between the target and the warped source, each with its local mean
-/// removed, and where the warp is valid (the residual means nothing elsewhere).
+/// removed, and the mask of where the warp is valid: elsewhere the residual is computed but means
+/// nothing, and it is not marked (the caller combines the two in the pass it makes anyway).
 pub fn photometric_residual(
     target: &GrayImage,
     source: &GrayImage,
