@@ -7,7 +7,6 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -19,7 +18,6 @@ use crate::config::Config;
 use crate::inference::{Models, init_runtime};
 use crate::service::{Admission, Service, Settings, TimeLimit};
 use crate::storage::Storage;
-use crate::telemetry::Metrics;
 
 /// A server with its listeners bound, ready to run.
 pub struct Application {
@@ -88,7 +86,7 @@ impl Application {
         let grace = Duration::from_secs(server.shutdown_grace_s);
         let (stop_tx, stop_rx) = watch::channel(false);
 
-        let metrics = Arc::new(Metrics::new());
+        let metrics = self.service.metrics();
         let router = crate::http::router(self.service.clone(), metrics.clone(), timeout);
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 

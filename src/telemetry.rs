@@ -1,4 +1,6 @@
-//! Logs (tracing) and Prometheus metrics (HTTP requests here; gRPC calls through `grpc::metrics`).
+//! Logs (tracing) and Prometheus metrics (HTTP requests here; gRPC calls through `grpc::metrics`;
+//! detections, by outcome and per stage, from the service, since both protocols and every detection call
+//! shape end there).
 //!
 //! Metrics live in a registry owned by the application rather than in a global
 //! one, so that several servers in one test process do not share counters.
@@ -34,6 +36,8 @@ pub struct Metrics {
     grpc_calls: IntCounterVec,
     grpc_latency: HistogramVec,
     watches_open: IntGauge,
+    detections: IntCounterVec,
+    detection_stages: HistogramVec,
 }
 
 impl Metrics {
@@ -70,13 +74,39 @@ impl Metrics {
         let watches_open =
             IntGauge::new("changedet_watches_open", "Change watches (SSE and gRPC) open now").expect("valid metric");
         registry.register(Box::new(watches_open.clone())).expect("unique metric");
-        for metric in [&requests, &grpc_calls] {
+        let detections = IntCounterVec::new(
+            Opts::new(
+                "changedet_detections_total",
+                "Detection requests the service ran, by outcome: stored, or the error code (no_reference, overloaded, ...)",
+            ),
+            &["outcome"],
+        )
+        .expect("valid metric");
+        let detection_stages = HistogramVec::new(
+            HistogramOpts::new(
+                "changedet_detection_stage_duration_seconds",
+                "Time of each stage of the stored detections (the stages of their timings; total is the whole)",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &["stage"],
+        )
+        .expect("valid metric");
+        for metric in [&requests, &grpc_calls, &detections] {
             registry.register(Box::new(metric.clone())).expect("unique metric");
         }
-        for metric in [&latency, &grpc_latency] {
+        for metric in [&latency, &grpc_latency, &detection_stages] {
             registry.register(Box::new(metric.clone())).expect("unique metric");
         }
-        Self { registry, requests, latency, grpc_calls, grpc_latency, watches_open }
+        Self { registry, requests, latency, grpc_calls, grpc_latency, watches_open, detections, detection_stages }
+    }
+
+    /// Counts one ended detection request by `outcome` and, for a stored one, observes its stage `timings`
+    /// (stage name, milliseconds).
+    pub fn record_detection<'a>(&self, outcome: &str, timings: impl IntoIterator<Item = (&'a str, f64)>) {
+        self.detections.with_label_values(&[outcome]).inc();
+        for (stage, ms) in timings {
+            self.detection_stages.with_label_values(&[stage]).observe(ms / 1000.0);
+        }
     }
 
     /// Counts and times one ended gRPC call.

@@ -266,6 +266,50 @@ async fn the_same_request_gives_the_same_answer_and_switches_change_what_they_sh
     server.stop().await;
 }
 
+/// `/metrics` counts detections by outcome (stored, or the refusal's error code) and times the stages of
+/// the stored ones, whichever protocol brought them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_count_detections_by_outcome_and_time_their_stages() {
+    let data = TestData::new(Backend::Sqlite).await;
+    let server = TestServer::start(data.config()).await;
+    register_references(&server).await;
+    let frame = &runs(RunKind::Live)[0].1;
+    let (status, stored) = detect(&server, frame, json!({})).await;
+    assert_eq!(status, 201, "{stored}");
+    let far = json!({"pose": {"x": 500.0, "y": 500.0, "yaw": 0.0}, "captured_at": "2026-12-12T10:00:00Z"});
+    let (status, body) = detect_raw(&server, far.to_string(), file(&frame.rgb)).await;
+    assert_eq!(status, 422, "{body}");
+    let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let p = frame.slam_pose;
+    let request = pb::DetectRequest {
+        site_id: SITE.into(),
+        image: file(&frame.rgb),
+        pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
+        captured_at: "2026-12-12T10:00:00Z".into(),
+        options: None,
+    };
+    grpc.detect(request).await.unwrap();
+
+    let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let value = |series: &str| {
+        metrics
+            .lines()
+            .find_map(|l| l.strip_prefix(series).and_then(|rest| rest.strip_prefix(' ')))
+            .unwrap_or_else(|| panic!("no {series} in\n{metrics}"))
+            .to_owned()
+    };
+    assert_eq!(value(r#"changedet_detections_total{outcome="stored"}"#), "2");
+    assert_eq!(value(r#"changedet_detections_total{outcome="no_reference"}"#), "1");
+    let stages = stage_names(&stored);
+    assert!(stages.contains(&"detector".to_owned()) && stages.contains(&"total".to_owned()), "{stages:?}");
+    for stage in stages {
+        assert_eq!(value(&format!(r#"changedet_detection_stage_duration_seconds_count{{stage="{stage}"}}"#)), "2");
+    }
+    let total: f64 = value(r#"changedet_detection_stage_duration_seconds_sum{stage="total"}"#).parse().unwrap();
+    assert!(total > 0.0 && total < 600.0, "seconds, not milliseconds: {total}");
+    server.stop().await;
+}
+
 /// How both protocols refuse an unknown polarity (as the other options' values: `invalid_argument`).
 const POLARITY_REFUSAL: &str = "options.polarity: must be inliers, unexplained or none";
 

@@ -162,8 +162,21 @@ impl Service {
         }
     }
 
-    /// Runs detection on one live frame and stores the result.
+    /// Runs detection on one live frame and stores the result; counted in the metrics by outcome, with
+    /// the stored result's stage timings.
     pub async fn detect(&self, caller: &Caller, site: &str, input: DetectInput) -> Result<DetectionOutcome> {
+        let result = self.detect_and_store(caller, site, input).await;
+        match &result {
+            Ok(outcome) => {
+                let timings = outcome.detection.timings.iter().map(|t| (t.stage.as_str(), t.ms));
+                self.inner.metrics.record_detection("stored", timings);
+            }
+            Err(e) => self.inner.metrics.record_detection(e.code(), []),
+        }
+        result
+    }
+
+    async fn detect_and_store(&self, caller: &Caller, site: &str, input: DetectInput) -> Result<DetectionOutcome> {
         let started = Instant::now();
         let models = self.inner.models.clone();
         let (Some(_), Some(detector)) = (&models.descriptor, &models.detector) else {

@@ -78,6 +78,8 @@ struct Inner {
     batch_time_limit: std::time::Duration,
     /// The open change watches.
     watches: Watches,
+    /// The process's Prometheus metrics: the protocols record their calls, the service its detections.
+    metrics: Arc<crate::telemetry::Metrics>,
 }
 
 /// What `/readyz` reports.
@@ -135,8 +137,14 @@ impl Service {
             models,
             batch_time_limit,
             watches,
+            metrics: Arc::new(crate::telemetry::Metrics::new()),
         };
         Ok(Self { inner: Arc::new(inner) })
+    }
+
+    /// The process's metrics, which the HTTP and gRPC layers record their calls in.
+    pub fn metrics(&self) -> Arc<crate::telemetry::Metrics> {
+        self.inner.metrics.clone()
     }
 
     /// The configured input limits.
