@@ -2,8 +2,8 @@
 //! detections, by outcome and per stage, from the service, since both protocols and every detection call
 //! shape end there).
 //!
-//! Metrics live in a registry owned by the application rather than in a global
-//! one, so that several servers in one test process do not share counters.
+//! Metrics live in a registry owned by each server's service rather than in a global one, so that several
+//! servers in one test process do not share counters.
 
 use std::time::Instant;
 
@@ -28,7 +28,7 @@ pub fn init_tracing(config: &LogConfig) {
 /// Latency buckets, seconds, of both protocols' request histograms.
 const LATENCY_BUCKETS: [f64; 13] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
 
-/// The request metrics of both protocols.
+/// A server's metrics: both protocols' calls, the open watches, the detections.
 pub struct Metrics {
     registry: Registry,
     requests: IntCounterVec,
@@ -85,7 +85,7 @@ impl Metrics {
         let detection_stages = HistogramVec::new(
             HistogramOpts::new(
                 "changedet_detection_stage_duration_seconds",
-                "Time of each stage of the stored detections (the stages of their timings; total is the whole)",
+                "Time of each stage of the stored detections (their timings' stages; total: up to the database insert)",
             )
             .buckets(LATENCY_BUCKETS.to_vec()),
             &["stage"],
@@ -102,7 +102,7 @@ impl Metrics {
 
     /// Counts one ended detection request by `outcome` and, for a stored one, observes its stage `timings`
     /// (stage name, milliseconds).
-    pub fn record_detection<'a>(&self, outcome: &str, timings: impl IntoIterator<Item = (&'a str, f64)>) {
+    pub fn record_detection<'a>(&self, outcome: &'static str, timings: impl IntoIterator<Item = (&'a str, f64)>) {
         self.detections.with_label_values(&[outcome]).inc();
         for (stage, ms) in timings {
             self.detection_stages.with_label_values(&[stage]).observe(ms / 1000.0);

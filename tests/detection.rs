@@ -281,14 +281,17 @@ async fn metrics_count_detections_by_outcome_and_time_their_stages() {
     assert_eq!(status, 422, "{body}");
     let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
     let p = frame.slam_pose;
-    let request = pb::DetectRequest {
+    let request = || pb::DetectRequest {
         site_id: SITE.into(),
         image: file(&frame.rgb),
         pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
         captured_at: "2026-12-12T10:00:00Z".into(),
         options: None,
     };
-    grpc.detect(request).await.unwrap();
+    let unary = grpc.detect(request()).await.unwrap().into_inner();
+    let mut answers = grpc.detect_stream(tokio_stream::iter(vec![request()])).await.unwrap().into_inner();
+    let answer = answers.message().await.unwrap().expect("one answer");
+    let Some(pb::detect_stream_response::Outcome::Result(streamed)) = answer.outcome else { panic!("{answer:?}") };
 
     let metrics = server.client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
     let value = |series: &str| {
@@ -298,15 +301,23 @@ async fn metrics_count_detections_by_outcome_and_time_their_stages() {
             .unwrap_or_else(|| panic!("no {series} in\n{metrics}"))
             .to_owned()
     };
-    assert_eq!(value(r#"changedet_detections_total{outcome="stored"}"#), "2");
+    assert_eq!(value(r#"changedet_detections_total{outcome="stored"}"#), "3");
     assert_eq!(value(r#"changedet_detections_total{outcome="no_reference"}"#), "1");
     let stages = stage_names(&stored);
     assert!(stages.contains(&"detector".to_owned()) && stages.contains(&"total".to_owned()), "{stages:?}");
     for stage in stages {
-        assert_eq!(value(&format!(r#"changedet_detection_stage_duration_seconds_count{{stage="{stage}"}}"#)), "2");
+        assert_eq!(value(&format!(r#"changedet_detection_stage_duration_seconds_count{{stage="{stage}"}}"#)), "3");
     }
-    let total: f64 = value(r#"changedet_detection_stage_duration_seconds_sum{stage="total"}"#).parse().unwrap();
-    assert!(total > 0.0 && total < 600.0, "seconds, not milliseconds: {total}");
+    // The histogram's sum is the three answers' own totals, in seconds.
+    let total_ms = |timings: Vec<(String, f64)>| timings.into_iter().find(|(s, _)| s == "total").unwrap().1;
+    let http_timings = stored["timings"].as_array().unwrap().iter();
+    let http_total =
+        total_ms(http_timings.map(|t| (t["stage"].as_str().unwrap().into(), t["ms"].as_f64().unwrap())).collect());
+    let grpc_total =
+        |r: pb::DetectResponse| total_ms(r.change.unwrap().timings.into_iter().map(|t| (t.stage, t.ms)).collect());
+    let want_s = (http_total + grpc_total(unary) + grpc_total(streamed)) / 1000.0;
+    let sum: f64 = value(r#"changedet_detection_stage_duration_seconds_sum{stage="total"}"#).parse().unwrap();
+    assert!((sum - want_s).abs() < 1e-6 * want_s.max(1.0), "sum {sum} s against the answers' {want_s} s");
     server.stop().await;
 }
 

@@ -78,7 +78,7 @@ struct Inner {
     batch_time_limit: std::time::Duration,
     /// The open change watches.
     watches: Watches,
-    /// The process's Prometheus metrics: the protocols record their calls, the service its detections.
+    /// This server's Prometheus metrics: the protocols record their calls, the service its detections.
     metrics: Arc<crate::telemetry::Metrics>,
 }
 
@@ -142,7 +142,7 @@ impl Service {
         Ok(Self { inner: Arc::new(inner) })
     }
 
-    /// The process's metrics, which the HTTP and gRPC layers record their calls in.
+    /// This server's metrics, which the HTTP and gRPC layers record their calls in.
     pub fn metrics(&self) -> Arc<crate::telemetry::Metrics> {
         self.inner.metrics.clone()
     }
