@@ -86,8 +86,7 @@ impl Application {
         let grace = Duration::from_secs(server.shutdown_grace_s);
         let (stop_tx, stop_rx) = watch::channel(false);
 
-        let metrics = self.service.metrics();
-        let router = crate::http::router(self.service.clone(), metrics.clone(), timeout);
+        let router = crate::http::router(self.service.clone(), timeout);
         let http = axum::serve(self.http, router).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (routes, health) = crate::grpc::routes(self.service.clone()).await?;
@@ -100,7 +99,7 @@ impl Application {
             // closing its connection, whose watch would otherwise hold its place for ever.
             .http2_keepalive_interval(Some(GRPC_KEEPALIVE_INTERVAL))
             .http2_keepalive_timeout(Some(GRPC_KEEPALIVE_TIMEOUT))
-            .layer(crate::grpc::MetricsLayer::new(metrics))
+            .layer(crate::grpc::MetricsLayer::new(self.service.metrics()))
             .add_routes(routes)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx.clone()));
 

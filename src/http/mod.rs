@@ -77,9 +77,10 @@ pub struct AppState {
 )]
 struct ApiDoc;
 
-/// The whole HTTP application.
-pub fn router(service: Service, metrics: Arc<Metrics>, request_timeout: Duration) -> Router {
+/// The whole HTTP application, recording its requests in the service's metrics.
+pub fn router(service: Service, request_timeout: Duration) -> Router {
     let limits = service.limits().clone();
+    let metrics = service.metrics();
     let state = AppState { service, metrics: metrics.clone() };
     let references = Router::new()
         .route("/v1/sites/{site_id}/references", post(handlers::register_reference).get(handlers::list_references))
