@@ -95,6 +95,18 @@ async fn detect_raw_in(server: &TestServer, site: &str, metadata: String, image:
     (r.status().as_u16(), r.json().await.unwrap())
 }
 
+/// A gRPC detection of `frame` at its SLAM pose, with `image` as its bytes and the default options.
+fn grpc_request(frame: &FrameEntry, image: Vec<u8>) -> pb::DetectRequest {
+    let p = frame.slam_pose;
+    pb::DetectRequest {
+        site_id: SITE.into(),
+        pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
+        captured_at: "2026-12-12T10:00:00Z".into(),
+        image,
+        options: None,
+    }
+}
+
 fn png_field(body: &Value, field: &str) -> image::GrayImage {
     let bytes = base64::engine::general_purpose::STANDARD.decode(body[field].as_str().unwrap()).unwrap();
     image::load_from_memory(&bytes).unwrap().into_luma8()
@@ -280,14 +292,7 @@ async fn metrics_count_detections_by_outcome_and_time_their_stages() {
     let (status, body) = detect_raw(&server, far.to_string(), file(&frame.rgb)).await;
     assert_eq!(status, 422, "{body}");
     let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
-    let p = frame.slam_pose;
-    let request = || pb::DetectRequest {
-        site_id: SITE.into(),
-        image: file(&frame.rgb),
-        pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
-        captured_at: "2026-12-12T10:00:00Z".into(),
-        options: None,
-    };
+    let request = || grpc_request(frame, file(&frame.rgb));
     let unary = grpc.detect(request()).await.unwrap().into_inner();
     let mut answers = grpc.detect_stream(tokio_stream::iter(vec![request()])).await.unwrap().into_inner();
     let answer = answers.message().await.unwrap().expect("one answer");
@@ -426,13 +431,7 @@ async fn requests_that_find_every_cpu_worker_busy_are_refused_with_a_retry_hint(
 
     // gRPC: RESOURCE_EXHAUSTED with the hint in the metadata, while an HTTP detection holds the worker.
     let grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
-    let request = || pb::DetectRequest {
-        site_id: SITE.into(),
-        pose: Some(pb::Pose { x: p.x, y: p.y, yaw: p.yaw }),
-        captured_at: "2026-12-12T10:00:00Z".into(),
-        image: file(&frame.rgb),
-        options: None,
-    };
+    let request = || grpc_request(frame, file(&frame.rgb));
     let (mut a, mut b) = (grpc.clone(), grpc.clone());
     let (http, first, second) = tokio::join!(send(), a.detect(request()), b.detect(request()));
     let refusals: Vec<tonic::Status> = [first, second].into_iter().filter_map(Result::err).collect();
@@ -455,14 +454,11 @@ async fn grpc_detects_unary_and_over_a_stream_that_survives_a_bad_frame() {
     let live = runs(RunKind::Live);
     let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
     let request = |frame: &FrameEntry, image: Vec<u8>| pb::DetectRequest {
-        site_id: SITE.into(),
-        pose: Some(pb::Pose { x: frame.slam_pose.x, y: frame.slam_pose.y, yaw: frame.slam_pose.yaw }),
-        captured_at: "2026-12-12T10:00:00Z".into(),
-        image,
         options: Some(pb::DetectOptions {
             pairing: Some(pb::PairingOptions { sequence_half_length: Some(1), ..Default::default() }),
             ..Default::default()
         }),
+        ..grpc_request(frame, image)
     };
     let unary = grpc.detect(request(&live[0].1, file(&live[0].1.rgb))).await.unwrap().into_inner();
     let change = unary.change.unwrap();
