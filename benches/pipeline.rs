@@ -23,7 +23,7 @@ use changedet::sim::runs::PathCurve;
 use changedet::sim::{Domain, Pose2};
 use changedet::vision::attention::{AttentionParams, Polarity, combine, match_sequence};
 use changedet::vision::calibrated::{self, CalibratedParams};
-use changedet::vision::flow::{DisParams, dense_flow};
+use changedet::vision::flow::{DisFrame, DisParams, dense_flow};
 use changedet::vision::mnn::{WindowedSearch, mutual_nearest_neighbours};
 use changedet::vision::regions::regions;
 use changedet::vision::uncertainty::{UncertaintyParams, align};
@@ -83,6 +83,8 @@ fn bench(c: &mut Criterion) {
     });
     let camera = Preset::Paper.config().camera().site_camera().for_frames(640, 480);
     let poses = (live_pose.into(), path.pose(at).into());
+    // Built in the service's alignment stage, which the geometry's guided passes share.
+    let frames = DisFrame::pair(&live_gray, &ref_gray, &DisParams::default());
     group.bench_function("geometry_refinement", |b| {
         b.iter_batched(
             || alignment.clone(),
@@ -92,8 +94,7 @@ fn bench(c: &mut Criterion) {
                 let with_uncertainty = detector.scoring().uncertainty_product;
                 calibrated::align(
                     &camera,
-                    &live_gray,
-                    &ref_gray,
+                    (&frames.0, &frames.1),
                     first,
                     poses,
                     &dis,

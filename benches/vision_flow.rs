@@ -3,7 +3,7 @@
 //! Run briefly: `cargo bench --bench vision_flow` (10 samples each). Inputs are synthetic so the bench
 //! needs no data set: a smooth multi-scale texture and a copy warped by a small homography.
 
-use changedet::vision::flow::{DisParams, FlowField, dense_flow};
+use changedet::vision::flow::{DisFrame, DisParams, FlowField, dense_flow};
 use changedet::vision::ransac::{Correspondence, Homography, RansacConfig, estimate_homography};
 use changedet::vision::uncertainty::{UncertaintyParams, align};
 use changedet::vision::warp::warp;
@@ -63,6 +63,9 @@ fn benches(c: &mut Criterion) {
     let params = DisParams::default();
     c.bench_function("dense_flow 640x480 one direction", |b| {
         b.iter(|| dense_flow(black_box(&target), black_box(&source), None, &params))
+    });
+    c.bench_function("dis_frames 640x480 both pyramids", |b| {
+        b.iter(|| DisFrame::pair(black_box(&target), black_box(&source), &params))
     });
     let unc = UncertaintyParams::default();
     c.bench_function("align 640x480 fwd+bwd+uncertainty", |b| {

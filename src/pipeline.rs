@@ -20,10 +20,10 @@ use crate::domain::{Camera, Pose, StageSwitches, StageTiming};
 use crate::inference::{Aligner, ChangeDetector, PatchDescriptor};
 use crate::vision::attention::{AttentionParams, Polarity, ReferenceMatch, combine, match_reference, match_sequence};
 use crate::vision::calibrated::{self, CalibratedParams};
-use crate::vision::flow::{DisParams, dense_flow};
+use crate::vision::flow::{DisFrame, DisParams, dense_flow};
 use crate::vision::regions::{Region, regions};
 use crate::vision::resize::{into_size, resize_nearest};
-use crate::vision::uncertainty::{UncertaintyParams, align};
+use crate::vision::uncertainty::{UncertaintyParams, align, align_between};
 use crate::vision::warp::warp;
 use crate::vision::{DescriptorGrid, GrayImage, Mask, RgbImage};
 
@@ -157,17 +157,18 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
             // With the camera known, DIS's pass ("alignment", both directions whatever the certainty
             // product: the geometry is fitted where they agree) is refined with the two-view geometry.
             (None, Some(views)) => {
-                let (gray, first) = timings.time("alignment", || {
-                    let gray = (live.to_gray(), reference.to_gray());
-                    let first = align(&gray.0, &gray.1, prior.as_ref(), &dis, &params);
-                    (gray, first)
-                });
+                // The frames' pyramids, built here, serve the geometry's guided passes too.
+                let start = Instant::now();
+                let gray = (live.to_gray(), reference.to_gray());
+                let frames = DisFrame::pair(&gray.0, &gray.1, &dis);
+                let first = align_between(&frames.0, &frames.1, prior.as_ref(), &dis, &params);
+                timings.since("alignment", start);
                 let first = first.map_err(|e| e.to_string())?;
                 let refined = timings.time("geometry", || {
                     let camera = views.camera.for_frames(w, h);
                     let (poses, calibrated) =
                         ((views.live.into(), views.reference.into()), CalibratedParams::default());
-                    calibrated::align(&camera, &gray.0, &gray.1, first, poses, &dis, &params, &calibrated, wanted)
+                    calibrated::align(&camera, (&frames.0, &frames.1), first, poses, &dis, &params, &calibrated, wanted)
                 });
                 (refined.flow, refined.uncertainty)
             }

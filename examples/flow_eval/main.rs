@@ -38,9 +38,9 @@ use changedet::index::{PairingParams, SiteMap};
 use changedet::preprocess::{ReferenceFrames, index_references};
 use changedet::sim::{self, Camera, Dataset, Domain, DomainEntry, FrameEntry, Pose2, Preset, RunKind};
 use changedet::vision::calibrated::{self, CalibratedParams};
-use changedet::vision::flow::DisParams;
+use changedet::vision::flow::{DisFrame, DisParams};
 use changedet::vision::ransac::{Correspondence, Homography};
-use changedet::vision::uncertainty::{UncertaintyParams, align};
+use changedet::vision::uncertainty::{UncertaintyParams, align_between};
 use changedet::vision::{GrayImage, RgbImage};
 use std::error::Error;
 use std::path::PathBuf;
@@ -371,10 +371,11 @@ fn main() -> Res<()> {
                 (None, kind) => pose_prior(&camera, kind, live.slam_pose, reference.slam_pose),
             };
             let t = Instant::now();
-            let mut al = align(&lg, &rg, prior.as_ref(), &a.dis, &a.unc)?;
+            let frames = DisFrame::pair(&lg, &rg, &a.dis);
+            let mut al = align_between(&frames.0, &frames.1, prior.as_ref(), &a.dis, &a.unc)?;
             let prior = if a.prior == Prior::Refit {
                 let h = refit_prior(&al);
-                al = align(&lg, &rg, h.as_ref(), &a.dis, &a.unc)?;
+                al = align_between(&frames.0, &frames.1, h.as_ref(), &a.dis, &a.unc)?;
                 h
             } else {
                 prior
@@ -386,8 +387,16 @@ fn main() -> Res<()> {
                     Poses::True => ((live.pose.into(), reference.pose.into()), true),
                 };
                 let params = CalibratedParams { exact_poses, ..a.calibrated_params };
-                let refined =
-                    calibrated::align(&vision_camera, &lg, &rg, al.clone(), pair, &a.dis, &a.unc, &params, true);
+                let refined = calibrated::align(
+                    &vision_camera,
+                    (&frames.0, &frames.1),
+                    al.clone(),
+                    pair,
+                    &a.dis,
+                    &a.unc,
+                    &params,
+                    true,
+                );
                 // The flow and uncertainty evaluated are the geometric ones (`al.backward` stays DIS's).
                 al.flow = refined.flow;
                 al.uncertainty = refined.uncertainty.ok_or("the geometric flows have no uncertainty")?;

@@ -22,9 +22,9 @@ pub struct Pyramid {
 
 impl Pyramid {
     /// Builds at most `max_levels` levels (at least one), stopping before a level's shorter side would drop
-    /// below `min_side` pixels.
-    pub fn build(img: &GrayImage, max_levels: usize, min_side: usize) -> Self {
-        let mut levels = vec![img.clone()];
+    /// below `min_side` pixels. `img` becomes level 0.
+    pub fn build(img: GrayImage, max_levels: usize, min_side: usize) -> Self {
+        let mut levels = vec![img];
         while levels.len() < max_levels.max(1) {
             let last = levels.last().expect("non-empty");
             if last.width().min(last.height()).div_ceil(2) < min_side {
@@ -58,7 +58,7 @@ mod tests {
     #[test]
     fn pyramid_halves_sizes_and_keeps_ramps_aligned() {
         let img = GrayImage::from_fn(65, 40, |x, _| x as f32);
-        let p = Pyramid::build(&img, 10, 8);
+        let p = Pyramid::build(img, 10, 8);
         assert_eq!(p.len(), 3);
         assert_eq!((p.level(1).width(), p.level(1).height()), (33, 20));
         assert_eq!((p.level(2).width(), p.level(2).height()), (17, 10));

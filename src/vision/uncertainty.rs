@@ -18,7 +18,7 @@
 
 use super::VisionError;
 use super::filter::{box_blur, sobel};
-use super::flow::{DisParams, FlowField, dense_flow};
+use super::flow::{DisFrame, DisParams, FlowField, dense_flow_between};
 use super::image::{GrayImage, Image, Mask};
 use super::ransac::Homography;
 use super::warp::warp;
@@ -125,16 +125,28 @@ pub fn align(
     dis: &DisParams,
     params: &UncertaintyParams,
 ) -> Result<Alignment, VisionError> {
-    if (target.width(), target.height()) != (source.width(), source.height()) {
-        return Err(VisionError::SizeMismatch {
-            a: (target.width(), target.height()),
-            b: (source.width(), source.height()),
-        });
+    let (target, source) = DisFrame::pair(target, source, dis);
+    align_between(&target, &source, prior, dis, params)
+}
+
+/// [`align`] on frames whose pyramids are built already (both directions share them).
+pub fn align_between(
+    target: &DisFrame,
+    source: &DisFrame,
+    prior: Option<&Homography>,
+    dis: &DisParams,
+    params: &UncertaintyParams,
+) -> Result<Alignment, VisionError> {
+    let (t, s) = (target.image, source.image);
+    if (t.width(), t.height()) != (s.width(), s.height()) {
+        return Err(VisionError::SizeMismatch { a: (t.width(), t.height()), b: (s.width(), s.height()) });
     }
     let inverse = prior.and_then(Homography::inverse);
-    let (flow, backward) =
-        rayon::join(|| dense_flow(target, source, prior, dis), || dense_flow(source, target, inverse.as_ref(), dis));
-    let uncertainty = uncertainty(target, source, &flow, &backward, params)?;
+    let (flow, backward) = rayon::join(
+        || dense_flow_between(target, source, prior, dis),
+        || dense_flow_between(source, target, inverse.as_ref(), dis),
+    );
+    let uncertainty = uncertainty(t, s, &flow, &backward, params)?;
     Ok(Alignment { flow, backward, uncertainty })
 }
 

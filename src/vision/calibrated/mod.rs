@@ -24,7 +24,7 @@ pub use geometry::{Camera, Geometry, Match, PlanarPose};
 pub use pose::{confident_matches, refine_pose};
 
 use crate::vision::GrayImage;
-use crate::vision::flow::{DisParams, FlowField, dense_flow_guided};
+use crate::vision::flow::{DisFrame, DisParams, FlowField, dense_flow_guided};
 use crate::vision::uncertainty::{Alignment, UncertaintyParams, uncertainty};
 use fill::geometric_flow;
 
@@ -105,15 +105,15 @@ pub struct Refined {
 }
 
 /// Stage 1 with the camera known, from the caller's first pass `first` (DIS with its prior, both
-/// directions). `poses` are the SLAM poses `(live, reference)`. With `with_uncertainty` the uncertainty is
-/// computed for the flow returned: the geometric flows' own consistency alone misses their errors (forward
-/// and backward come from one geometry, so they agree even where it is wrong), DIS's alone misses where
-/// the fill departs from DIS; the larger of the two ranks errors best (sparsification, `docs/results.md`).
+/// directions) on the same `frames` `(live, reference)`, whose pyramids the guided passes reuse. `poses`
+/// are the SLAM poses `(live, reference)`. With `with_uncertainty` the uncertainty is computed for the
+/// flow returned: the geometric flows' own consistency alone misses their errors (forward and backward
+/// come from one geometry, so they agree even where it is wrong), DIS's alone misses where the fill
+/// departs from DIS; the larger of the two ranks errors best (sparsification, `docs/results.md`).
 #[allow(clippy::too_many_arguments)]
 pub fn align(
     camera: &Camera,
-    live: &GrayImage,
-    reference: &GrayImage,
+    frames: (&DisFrame, &DisFrame),
     first: Alignment,
     poses: (PlanarPose, PlanarPose),
     dis: &DisParams,
@@ -121,6 +121,7 @@ pub fn align(
     params: &CalibratedParams,
     with_uncertainty: bool,
 ) -> Refined {
+    let (live, reference) = (frames.0.image, frames.1.image);
     let mut al = first;
     let mut pass = 1;
     loop {
@@ -141,8 +142,8 @@ pub fn align(
         );
         let next = backward.as_ref().filter(|_| more).and_then(|backward_guide| {
             let (flow, backward) = rayon::join(
-                || dense_flow_guided(live, reference, &[&guide], dis),
-                || dense_flow_guided(reference, live, &[backward_guide], dis),
+                || dense_flow_guided(frames.0, frames.1, &[&guide], dis),
+                || dense_flow_guided(frames.1, frames.0, &[backward_guide], dis),
             );
             let forward_unc = uncertainty(live, reference, &flow, &backward, unc_params).ok()?;
             Some(Alignment { flow, backward, uncertainty: forward_unc })

@@ -179,22 +179,62 @@ fn seed(tp: &Pyramid, sp: &Pyramid, prior: Option<&Homography>, params: &DisPara
     candidates.into_iter().map(|h| (score(&h), h)).max_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, h)| h)
 }
 
-/// Both frames blurred and in pyramids, as every coarse-to-fine pass needs them.
-struct Pyramids {
-    target: Pyramid,
-    source: Pyramid,
+/// A frame with its blurred pyramid, as every coarse-to-fine pass needs it. Built once per frame, it
+/// serves both directions and every pass of a request: the calibrated stage 1's four DIS calls used to
+/// build both frames' pyramids each, eight builds where two suffice. The pyramid depends on [`DisParams::blur_sigma`],
+/// [`DisParams::max_levels`], [`DisParams::min_level_side`] and [`DisParams::patch_size`] only, so passes
+/// that differ in the other settings (the finest level, say) share it.
+pub struct DisFrame<'a> {
+    /// The frame itself (the uncertainty's photometric residual reads it unblurred).
+    pub image: &'a GrayImage,
+    pyramid: Pyramid,
+    built_for: PyramidShape,
 }
 
-impl Pyramids {
-    fn build(target: &GrayImage, source: &GrayImage, params: &DisParams) -> Self {
-        let (t, s) =
-            rayon::join(|| gaussian_blur(target, params.blur_sigma), || gaussian_blur(source, params.blur_sigma));
+/// The settings a [`DisFrame`]'s pyramid was built with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PyramidShape {
+    blur_sigma: f32,
+    max_levels: usize,
+    min_side: usize,
+}
+
+impl PyramidShape {
+    fn of(params: &DisParams) -> Self {
         let min_side = params.min_level_side.max(params.patch_size);
-        let (target, source) = rayon::join(
-            || Pyramid::build(&t, params.max_levels, min_side),
-            || Pyramid::build(&s, params.max_levels, min_side),
-        );
-        Self { target, source }
+        Self { blur_sigma: params.blur_sigma, max_levels: params.max_levels, min_side }
+    }
+}
+
+impl<'a> DisFrame<'a> {
+    /// `image` blurred and in a pyramid for passes with `params`.
+    pub fn new(image: &'a GrayImage, params: &DisParams) -> Self {
+        let shape = PyramidShape::of(params);
+        let pyramid = Pyramid::build(gaussian_blur(image, shape.blur_sigma), shape.max_levels, shape.min_side);
+        Self { image, pyramid, built_for: shape }
+    }
+
+    /// Both frames of a pair, side by side.
+    pub fn pair(a: &'a GrayImage, b: &'a GrayImage, params: &DisParams) -> (Self, Self) {
+        rayon::join(|| Self::new(a, params), || Self::new(b, params))
+    }
+}
+
+/// A pass's two frames, target (live) and source (reference).
+struct Pyramids<'p> {
+    target: &'p Pyramid,
+    source: &'p Pyramid,
+}
+
+impl<'p> Pyramids<'p> {
+    /// The pyramids of `target` and `source`, or `None` (the caller's zero flow) when the frames are empty
+    /// or of different sizes. A pyramid built for other settings is a caller's bug.
+    fn of(target: &'p DisFrame, source: &'p DisFrame, params: &DisParams) -> Option<Self> {
+        let shape = PyramidShape::of(params);
+        debug_assert!(target.built_for == shape && source.built_for == shape, "a DisFrame built for other settings");
+        let (t, s) = (target.image, source.image);
+        ((t.width(), t.height()) == (s.width(), s.height()) && t.width() > 0 && t.height() > 0)
+            .then_some(Self { target: &target.pyramid, source: &source.pyramid })
     }
 
     /// Refines from the coarsest level to [`DisParams::finest_level`] and upsamples to full resolution.
@@ -231,12 +271,21 @@ impl Pyramids {
 /// case the translation takes its place (as it does when there is no prior). Both images must
 /// have the same size; otherwise the result is a zero flow of the target's size.
 pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homography>, params: &DisParams) -> FlowField {
-    let (w, h) = (target.width(), target.height());
-    if (w, h) != (source.width(), source.height()) || w == 0 || h == 0 {
-        return FlowField::new(w, h, [0.0, 0.0]);
-    }
-    let pyramids = Pyramids::build(target, source, params);
-    let prior = seed(&pyramids.target, &pyramids.source, prior, params);
+    let (target, source) = DisFrame::pair(target, source, params);
+    dense_flow_between(&target, &source, prior, params)
+}
+
+/// [`dense_flow`] on frames whose pyramids are built already.
+pub fn dense_flow_between(
+    target: &DisFrame,
+    source: &DisFrame,
+    prior: Option<&Homography>,
+    params: &DisParams,
+) -> FlowField {
+    let Some(pyramids) = Pyramids::of(target, source, params) else {
+        return FlowField::new(target.image.width(), target.image.height(), [0.0, 0.0]);
+    };
+    let prior = seed(pyramids.target, pyramids.source, prior, params);
     // The prior in each level's pixels, scaled once per level rather than once per patch.
     let at_level: Vec<Option<Homography>> =
         (0..pyramids.target.len()).map(|l| prior.as_ref().map(|hm| hm.scaled(0.5f64.powi(l as i32)))).collect();
@@ -258,19 +307,13 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
 /// (the calibrated stage 1, [`crate::vision::calibrated`]), so that patches whose coarse-to-fine start was
 /// wrong by tens of pixels can still lock onto the right match. Without a guide, or with
 /// frames or guides of different sizes, the result is a zero flow of the target's size.
-pub fn dense_flow_guided(
-    target: &GrayImage,
-    source: &GrayImage,
-    guides: &[&FlowField],
-    params: &DisParams,
-) -> FlowField {
-    let (w, h) = (target.width(), target.height());
+pub fn dense_flow_guided(target: &DisFrame, source: &DisFrame, guides: &[&FlowField], params: &DisParams) -> FlowField {
+    let (w, h) = (target.image.width(), target.image.height());
     let sized = |f: &&FlowField| (f.width(), f.height()) == (w, h);
-    if (w, h) != (source.width(), source.height()) || w == 0 || h == 0 || guides.is_empty() || !guides.iter().all(sized)
-    {
+    let pyramids = Pyramids::of(target, source, params).filter(|_| !guides.is_empty() && guides.iter().all(sized));
+    let Some(pyramids) = pyramids else {
         return FlowField::new(w, h, [0.0, 0.0]);
-    }
-    let pyramids = Pyramids::build(target, source, params);
+    };
     let guide_at = |guide: &FlowField, l: usize, c: [f32; 2]| {
         let scale = (1usize << l) as f32;
         let v = guide.sample_clamped(c[0] * scale, c[1] * scale);

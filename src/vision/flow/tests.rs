@@ -191,6 +191,7 @@ fn every_guide_is_offered_to_every_patch() {
     });
     let zero = FlowField::new(160, 128, [0.0, 0.0]);
     let params = DisParams::default();
+    let (target, source) = DisFrame::pair(&target, &source, &params);
     let guided = dense_flow_guided(&target, &source, &[&zero, &near], &params);
     let unguided = dense_flow_guided(&target, &source, &[&zero], &params);
     // Bands 20 px from the seam, where densification blends the two motions.
@@ -208,8 +209,10 @@ fn guides_or_frames_of_another_size_give_a_zero_flow() {
     let guide = FlowField::new(64, 48, [2.0, 0.0]);
     let params = DisParams::default();
     let zero = |f: &FlowField| (f.width(), f.height()) == (64, 48) && f.data().iter().all(|v| *v == [0.0, 0.0]);
+    let small = render(32, 24, |x, y| [x, y]);
+    let (a, b, small) = (DisFrame::new(&a, &params), DisFrame::new(&b, &params), DisFrame::new(&small, &params));
     assert!(zero(&dense_flow_guided(&b, &a, &[], &params)), "no guide");
     assert!(zero(&dense_flow_guided(&b, &a, &[&FlowField::new(32, 24, [2.0, 0.0])], &params)), "small guide");
-    assert!(zero(&dense_flow_guided(&b, &render(32, 24, |x, y| [x, y]), &[&guide], &params)), "small source");
+    assert!(zero(&dense_flow_guided(&b, &small, &[&guide], &params)), "small source");
     assert!(!zero(&dense_flow_guided(&b, &a, &[&guide], &params)), "a valid call moves");
 }
