@@ -129,7 +129,7 @@ pub fn align(
     align_between(&target, &source, prior, dis, params)
 }
 
-/// [`align`] on frames whose pyramids are built already (both directions share them).
+/// [`align`] on frames whose pyramids are built already for `dis` (both directions share them).
 pub fn align_between(
     target: &DisFrame,
     source: &DisFrame,
@@ -137,7 +137,7 @@ pub fn align_between(
     dis: &DisParams,
     params: &UncertaintyParams,
 ) -> Result<Alignment, VisionError> {
-    let (t, s) = (target.image, source.image);
+    let (t, s) = (target.image(), source.image());
     if (t.width(), t.height()) != (s.width(), s.height()) {
         return Err(VisionError::SizeMismatch { a: (t.width(), t.height()), b: (s.width(), s.height()) });
     }

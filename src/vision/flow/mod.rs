@@ -180,13 +180,12 @@ fn seed(tp: &Pyramid, sp: &Pyramid, prior: Option<&Homography>, params: &DisPara
 }
 
 /// A frame with its blurred pyramid, as every coarse-to-fine pass needs it. Built once per frame, it
-/// serves both directions and every pass of a request: the calibrated stage 1's four DIS calls used to
-/// build both frames' pyramids each, eight builds where two suffice. The pyramid depends on [`DisParams::blur_sigma`],
-/// [`DisParams::max_levels`], [`DisParams::min_level_side`] and [`DisParams::patch_size`] only, so passes
-/// that differ in the other settings (the finest level, say) share it.
+/// serves both directions and every pass of a request (the calibrated stage 1 makes four DIS calls). The
+/// pyramid depends on [`DisParams::blur_sigma`], [`DisParams::max_levels`], [`DisParams::min_level_side`]
+/// and [`DisParams::patch_size`] only: the passes that use a frame must agree on those (they may differ
+/// in the others, the finest level say). Debug builds check it.
 pub struct DisFrame<'a> {
-    /// The frame itself (the uncertainty's photometric residual reads it unblurred).
-    pub image: &'a GrayImage,
+    image: &'a GrayImage,
     pyramid: Pyramid,
     built_for: PyramidShape,
 }
@@ -194,7 +193,8 @@ pub struct DisFrame<'a> {
 /// The settings a [`DisFrame`]'s pyramid was built with.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct PyramidShape {
-    blur_sigma: f32,
+    /// The blur's bits, so that a NaN setting still equals itself.
+    blur_sigma_bits: u32,
     max_levels: usize,
     min_side: usize,
 }
@@ -202,7 +202,7 @@ struct PyramidShape {
 impl PyramidShape {
     fn of(params: &DisParams) -> Self {
         let min_side = params.min_level_side.max(params.patch_size);
-        Self { blur_sigma: params.blur_sigma, max_levels: params.max_levels, min_side }
+        Self { blur_sigma_bits: params.blur_sigma.to_bits(), max_levels: params.max_levels, min_side }
     }
 }
 
@@ -210,13 +210,18 @@ impl<'a> DisFrame<'a> {
     /// `image` blurred and in a pyramid for passes with `params`.
     pub fn new(image: &'a GrayImage, params: &DisParams) -> Self {
         let shape = PyramidShape::of(params);
-        let pyramid = Pyramid::build(gaussian_blur(image, shape.blur_sigma), shape.max_levels, shape.min_side);
+        let pyramid = Pyramid::build(gaussian_blur(image, params.blur_sigma), shape.max_levels, shape.min_side);
         Self { image, pyramid, built_for: shape }
     }
 
     /// Both frames of a pair, side by side.
     pub fn pair(a: &'a GrayImage, b: &'a GrayImage, params: &DisParams) -> (Self, Self) {
         rayon::join(|| Self::new(a, params), || Self::new(b, params))
+    }
+
+    /// The frame itself, unblurred (the uncertainty's photometric residual reads it).
+    pub fn image(&self) -> &'a GrayImage {
+        self.image
     }
 }
 
@@ -275,7 +280,8 @@ pub fn dense_flow(target: &GrayImage, source: &GrayImage, prior: Option<&Homogra
     dense_flow_between(&target, &source, prior, params)
 }
 
-/// [`dense_flow`] on frames whose pyramids are built already.
+/// [`dense_flow`] on frames whose pyramids are built already, for settings that agree with those they were
+/// built for (see [`DisFrame`]).
 pub fn dense_flow_between(
     target: &DisFrame,
     source: &DisFrame,
@@ -283,7 +289,7 @@ pub fn dense_flow_between(
     params: &DisParams,
 ) -> FlowField {
     let Some(pyramids) = Pyramids::of(target, source, params) else {
-        return FlowField::new(target.image.width(), target.image.height(), [0.0, 0.0]);
+        return FlowField::new(target.image().width(), target.image().height(), [0.0, 0.0]);
     };
     let prior = seed(pyramids.target, pyramids.source, prior, params);
     // The prior in each level's pixels, scaled once per level rather than once per patch.
@@ -305,10 +311,11 @@ pub fn dense_flow_between(
 /// patch is also offered each guide's displacement at its centre, and the first guide seeds the coarsest
 /// level (no global translation search). A second pass uses it when a first estimate of the scene exists
 /// (the calibrated stage 1, [`crate::vision::calibrated`]), so that patches whose coarse-to-fine start was
-/// wrong by tens of pixels can still lock onto the right match. Without a guide, or with
-/// frames or guides of different sizes, the result is a zero flow of the target's size.
+/// wrong by tens of pixels can still lock onto the right match. The frames are built for `params` (see
+/// [`DisFrame`]). Without a guide, or with frames or guides of different sizes, the result is a zero flow
+/// of the target's size.
 pub fn dense_flow_guided(target: &DisFrame, source: &DisFrame, guides: &[&FlowField], params: &DisParams) -> FlowField {
-    let (w, h) = (target.image.width(), target.image.height());
+    let (w, h) = (target.image().width(), target.image().height());
     let sized = |f: &&FlowField| (f.width(), f.height()) == (w, h);
     let pyramids = Pyramids::of(target, source, params).filter(|_| !guides.is_empty() && guides.iter().all(sized));
     let Some(pyramids) = pyramids else {

@@ -216,3 +216,13 @@ fn guides_or_frames_of_another_size_give_a_zero_flow() {
     assert!(zero(&dense_flow_guided(&b, &small, &[&guide], &params)), "small source");
     assert!(!zero(&dense_flow_guided(&b, &a, &[&guide], &params)), "a valid call moves");
 }
+
+#[cfg(debug_assertions)]
+#[test]
+#[should_panic(expected = "a DisFrame built for other settings")]
+fn a_frame_built_for_other_settings_is_a_bug_that_debug_builds_catch() {
+    let (a, b) = (render(64, 48, |x, y| [x, y]), render(64, 48, |x, y| [x + 2.0, y]));
+    let built = DisParams::default();
+    let (a, b) = DisFrame::pair(&a, &b, &built);
+    dense_flow_between(&b, &a, None, &DisParams { blur_sigma: 2.0 * built.blur_sigma, ..built });
+}
