@@ -314,12 +314,10 @@ async fn metrics_count_detections_by_outcome_and_time_their_stages() {
         assert_eq!(value(&format!(r#"changedet_detection_stage_duration_seconds_count{{stage="{stage}"}}"#)), "3");
     }
     // The histogram's sum is the three answers' own totals, in seconds.
-    let total_ms = |timings: Vec<(String, f64)>| timings.into_iter().find(|(s, _)| s == "total").unwrap().1;
-    let http_timings = stored["timings"].as_array().unwrap().iter();
     let http_total =
-        total_ms(http_timings.map(|t| (t["stage"].as_str().unwrap().into(), t["ms"].as_f64().unwrap())).collect());
+        stored["timings"].as_array().unwrap().iter().find(|t| t["stage"] == "total").unwrap()["ms"].as_f64().unwrap();
     let grpc_total =
-        |r: pb::DetectResponse| total_ms(r.change.unwrap().timings.into_iter().map(|t| (t.stage, t.ms)).collect());
+        |r: pb::DetectResponse| r.change.unwrap().timings.into_iter().find(|t| t.stage == "total").unwrap().ms;
     let want_s = (http_total + grpc_total(unary) + grpc_total(streamed)) / 1000.0;
     let sum: f64 = value(r#"changedet_detection_stage_duration_seconds_sum{stage="total"}"#).parse().unwrap();
     assert!((sum - want_s).abs() < 1e-6 * want_s.max(1.0), "sum {sum} s against the answers' {want_s} s");

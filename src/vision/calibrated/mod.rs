@@ -107,9 +107,10 @@ pub struct Refined {
 /// Stage 1 with the camera known, from the caller's first pass `first` (DIS with its prior, both
 /// directions) on the same `frames` `(live, reference)`, whose pyramids the guided passes reuse (built for
 /// `dis`). `poses` are the SLAM poses `(live, reference)`. With `with_uncertainty` the uncertainty is
-/// computed for the flow returned: the geometric flows' own consistency alone misses their errors (forward and backward
-/// come from one geometry, so they agree even where it is wrong), DIS's alone misses where the fill
-/// departs from DIS; the larger of the two ranks errors best (sparsification, `docs/results.md`).
+/// computed for the flow returned: the geometric flows' own consistency alone misses their errors
+/// (forward and backward come from one geometry, so they agree even where it is wrong), DIS's alone
+/// misses where the fill departs from DIS; the larger of the two ranks errors best (sparsification,
+/// `docs/results.md`).
 #[allow(clippy::too_many_arguments)]
 pub fn align(
     camera: &Camera,
