@@ -77,6 +77,9 @@ VPY         := $(VENV)/bin/python
 CHANGEDET   ?= $(CARGO) run --quiet --release --bin changedet --
 SIM         ?= $(CHANGEDET) sim
 MODEL_DATA  ?= $(CURDIR)/data/training
+# Extra flags of every `changedet preprocess` below: `PREPROCESS_FLAGS=--camera` makes stage 1 use the data
+# set's camera, as the service does on a site created with it (give such data its own MODEL_DATA).
+PREPROCESS_FLAGS ?=
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
@@ -127,7 +130,7 @@ $(MODEL_DATA)/sim-test/manifest.json:
 PAPER_DOMAINS = flooring store office hallway
 $(foreach d,$(PAPER_DOMAINS),$(MODEL_DATA)/pre-$(d)/preprocess.json): $(MODEL_DATA)/pre-%/preprocess.json: \
 	  $(MODEL_DATA)/sim-paper/manifest.json $(ORT_LIB)
-	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-$* --domains $* --overwrite
+	$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-paper --out $(MODEL_DATA)/pre-$* --domains $* --overwrite $(PREPROCESS_FLAGS)
 
 # More sites of a domain (other seeds, three live runs of 40 frames each): a detector trained on one room
 # learns that room (train_detector.py), so each detector sees five sites of its domain (the paper set's
@@ -141,7 +144,7 @@ $(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/sim-$(1)-$(s)/manifest.json
 
 $(foreach s,$(TRAIN_SITES) $(VAL_SITE),$(MODEL_DATA)/pre-$(1)-$(s)/preprocess.json): $(MODEL_DATA)/pre-$(1)-%/preprocess.json: \
 	  $(MODEL_DATA)/sim-$(1)-%/manifest.json $(ORT_LIB)
-	$$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-$(1)-$$* --out $(MODEL_DATA)/pre-$(1)-$$* --domains $(1) --overwrite
+	$$(CHANGEDET) preprocess --data $(MODEL_DATA)/sim-$(1)-$$* --out $(MODEL_DATA)/pre-$(1)-$$* --domains $(1) --overwrite $$(PREPROCESS_FLAGS)
 endef
 $(foreach d,$(TRAIN_DOMAINS),$(eval $(call domain_site_rules,$(d))))
 

@@ -12,6 +12,13 @@
 //! `u = 1` meaning "no reliable correspondence" that would keep exactly the
 //! badly aligned pixels; the paper's intent (suppress changes where the warp
 //! cannot be trusted) is the product with `1 − u`.
+//!
+//! Whatever the product, a live pixel whose correspondence leaves the reference
+//! has confidence 0: the reference has nothing there to differ from, so no
+//! change can be claimed. The paper's product does the same through its
+//! certainty (0 out of view), but the shipped detectors score without the
+//! product, and on unseen store sites the detector fired on those pixels
+//! (`docs/results.md`, twenty-fourth session).
 
 use std::borrow::Borrow;
 use std::time::Instant;
@@ -68,6 +75,9 @@ pub struct Prepared {
     /// certainty product and the reference is warped (`None` otherwise: DIS then runs one direction only,
     /// since the backward flow serves nothing but the uncertainty).
     pub uncertainty: Option<GrayImage>,
+    /// Where the warped reference has content (the correspondence stays inside the reference), working
+    /// size; `None` without warping, when the reference is used as it is.
+    pub seen: Option<Mask>,
     /// Attention over the descriptor grid, in the requested polarity.
     pub attention: Mask,
     /// Live descriptors.
@@ -148,7 +158,7 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     });
     let polarity = if attending { settings.polarity } else { Polarity::None };
     let attention = combine(&live_grid, &matches, polarity);
-    let (warped, uncertainty) = if settings.stages.warp {
+    let (warped, uncertainty, seen) = if settings.stages.warp {
         let wanted = settings.stages.uncertainty;
         let (dis, params) = (DisParams::default(), UncertaintyParams::default());
         let (flow, uncertainty) = match (aligner, &settings.views) {
@@ -188,15 +198,16 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
         // already says so; a learned aligner need not).
         let uncertainty = uncertainty
             .map(|u| GrayImage::from_fn_par(w, h, |x, y| if warped.valid.get(x, y) { u.get(x, y) } else { 1.0 }));
-        (warped.image, uncertainty)
+        (warped.image, uncertainty, Some(warped.valid))
     } else {
-        (reference, None)
+        (reference, None, None)
     };
-    Ok(Prepared { live, warped, uncertainty, attention, live_grid, matches })
+    Ok(Prepared { live, warped, uncertainty, seen, attention, live_grid, matches })
 }
 
 /// Stages 3 and 4: the change detector and post-processing, at the live frame's `size`. The probability is
-/// multiplied by the alignment certainty wherever `prepare` computed the uncertainty.
+/// multiplied by the alignment certainty wherever `prepare` computed the uncertainty, and is 0 wherever the
+/// warped reference has no content.
 pub fn detect(
     detector: &ChangeDetector,
     prepared: &Prepared,
@@ -210,10 +221,13 @@ pub fn detect(
     let prob = timings.time("detector", || detector.predict(&prepared.live, &prepared.warped, &attention))?;
     timings.time("postprocess", || {
         let prob = into_size(prob, w, h);
-        let confidence = match &prepared.uncertainty {
-            Some(u) => GrayImage::from_fn_par(w, h, |x, y| prob.get(x, y) * (1.0 - u.get(x, y))),
-            None => prob,
-        };
+        let confidence = GrayImage::from_fn_par(w, h, |x, y| {
+            let certainty = prepared.uncertainty.as_ref().map_or(1.0, |u| 1.0 - u.get(x, y));
+            match prepared.seen.as_ref().is_none_or(|seen| seen.get(x, y)) {
+                true => prob.get(x, y) * certainty,
+                false => 0.0,
+            }
+        });
         let confidence = into_size(confidence, size.0, size.1);
         let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
         Ok(Detected { confidence, mask, regions, attention: prepared.attention.clone() })
@@ -310,5 +324,47 @@ mod tests {
             error(&reference)
         );
         assert!(run(false, true).uncertainty.is_none());
+    }
+
+    /// Where the correspondence leaves the reference, the confidence is 0 with or without the certainty
+    /// product (whose certainty is 0 there anyway), although the detector's probability there is not;
+    /// elsewhere nothing changes.
+    #[test]
+    fn no_change_is_claimed_where_the_reference_has_no_content() {
+        let models = Models::load(&inference_config()).unwrap();
+        let (descriptor, detector) = (models.descriptor.as_ref().unwrap(), models.detector.as_ref().unwrap());
+        let block = |x: usize, y: usize| ((x / 6).wrapping_mul(73_856_093) ^ (y / 6).wrapping_mul(19_349_663)) % 97;
+        let frame = |dx: usize| RgbImage::from_fn(640, 480, |x, y| [block(x + dx, y) as f32 / 96.0; 3]);
+        // The live frame sees 12 px further right than the reference: its last columns are out of view.
+        let (live, reference) = (frame(12), frame(0));
+        for uncertainty in [false, true] {
+            let settings = Settings {
+                stages: StageSwitches { warp: true, attention: false, uncertainty },
+                polarity: Polarity::None,
+                threshold: 0.5,
+                min_region_area: 1,
+                matched: 0,
+                attention: AttentionParams::default(),
+                views: None,
+            };
+            let none: &[DescriptorGrid] = &[];
+            let mut timings = Timings::default();
+            let mut prepared =
+                prepare(descriptor, None, live.clone(), reference.clone(), none, &settings, &mut timings).unwrap();
+            let seen = prepared.seen.clone().expect("the reference was warped");
+            let unseen: Vec<(usize, usize)> =
+                (0..480).flat_map(|y| (0..640).map(move |x| (x, y))).filter(|&(x, y)| !seen.get(x, y)).collect();
+            assert!(unseen.len() >= 480 * 8, "only {} pixels out of view", unseen.len());
+            assert!(unseen.iter().all(|&(x, _)| x >= 620), "out of view away from the right border");
+            let with = detect(detector, &prepared, (640, 480), &settings, &mut timings).unwrap().confidence;
+            prepared.seen = None;
+            let without = detect(detector, &prepared, (640, 480), &settings, &mut timings).unwrap().confidence;
+            assert!(unseen.iter().all(|&(x, y)| with.get(x, y) == 0.0), "uncertainty product {uncertainty}");
+            // The product's certainty is 0 there already; the detector's probability alone is not.
+            let claimed = unseen.iter().filter(|&&(x, y)| without.get(x, y) > 0.0).count();
+            assert_eq!(claimed > 0, !uncertainty, "{claimed} pixels with the uncertainty product {uncertainty}");
+            let in_view = |x: usize, y: usize| seen.get(x, y);
+            assert!((0..480).all(|y| (0..640).filter(|&x| in_view(x, y)).all(|x| with.get(x, y) == without.get(x, y))));
+        }
     }
 }

@@ -192,7 +192,15 @@ def main(argv: list[str] | None = None) -> None:
         data = [m["dataset"] for _, m in sites]
         data_seed = [m["dataset_seed"] for _, m in sites]
         half_lengths = sorted({m["sequence_half_length"] for _, m in sites})
-        label = f"pipeline: changedet preprocess (T={'/'.join(map(str, half_lengths))}), attention {args.polarity}"
+        # Stage 1 with the data set's camera (`preprocess --camera`) is another input distribution: the
+        # sites of one model all have it or all lack it, and its label says which.
+        cameras = {bool(m.get("camera", False)) for _, m in sites + ([(None, val_manifest)] if info_val else [])}
+        if len(cameras) > 1:
+            p.error("--preprocessed / --val-preprocessed: some outputs were preprocessed with --camera, some without")
+        flag = " --camera" if cameras == {True} else ""
+        label = (
+            f"pipeline: changedet preprocess{flag} (T={'/'.join(map(str, half_lengths))}), attention {args.polarity}"
+        )
         polarity = args.polarity
     else:
         if args.data is None:
