@@ -252,15 +252,7 @@ mod tests {
         let descriptor = models.descriptor.as_ref().unwrap();
         let pattern = |x: usize, y: usize| ((x * 7 + y * 3) % 11) as f32 / 11.0;
         let frame = RgbImage::from_fn(640, 480, |x, y| [x as f32 / 640.0, y as f32 / 480.0, pattern(x, y)]);
-        let settings = Settings {
-            stages: StageSwitches { warp: true, attention: false, uncertainty: true },
-            polarity: Polarity::None,
-            threshold: 0.5,
-            min_region_area: 1,
-            matched: 0,
-            attention: AttentionParams::default(),
-            views: None,
-        };
+        let settings = settings_without_attention(true, true);
         let mut timings = Timings::default();
         let prepared = prepare(
             descriptor,
@@ -286,6 +278,25 @@ mod tests {
         }
     }
 
+    /// Random grey blocks of 6 px, shifted `dx` px left: texture everywhere, no repetition.
+    fn blocks(dx: usize) -> RgbImage {
+        let block = |x: usize, y: usize| ((x / 6).wrapping_mul(73_856_093) ^ (y / 6).wrapping_mul(19_349_663)) % 97;
+        RgbImage::from_fn(640, 480, |x, y| [block(x + dx, y) as f32 / 96.0; 3])
+    }
+
+    /// Settings with attention off and the given switches of stage 1.
+    fn settings_without_attention(warp: bool, uncertainty: bool) -> Settings {
+        Settings {
+            stages: StageSwitches { warp, attention: false, uncertainty },
+            polarity: Polarity::None,
+            threshold: 0.5,
+            min_region_area: 1,
+            matched: 0,
+            attention: AttentionParams::default(),
+            views: None,
+        }
+    }
+
     /// Without the certainty product DIS runs forward only: the same warp as with it, and no uncertainty;
     /// without warping there is none either.
     #[test]
@@ -293,20 +304,9 @@ mod tests {
         let config = InferenceConfig { detector_model: String::new(), ..inference_config() };
         let models = Models::load(&config).unwrap();
         let descriptor = models.descriptor.as_ref().unwrap();
-        // Random grey blocks of 6 px: texture everywhere, no repetition.
-        let block = |x: usize, y: usize| ((x / 6).wrapping_mul(73_856_093) ^ (y / 6).wrapping_mul(19_349_663)) % 97;
-        let frame = |dx: usize| RgbImage::from_fn(640, 480, |x, y| [block(x + dx, y) as f32 / 96.0; 3]);
-        let (live, reference) = (frame(0), frame(3));
+        let (live, reference) = (blocks(0), blocks(3));
         let run = |warp: bool, uncertainty: bool| {
-            let settings = Settings {
-                stages: StageSwitches { warp, attention: false, uncertainty },
-                polarity: Polarity::None,
-                threshold: 0.5,
-                min_region_area: 1,
-                matched: 0,
-                attention: AttentionParams::default(),
-                views: None,
-            };
+            let settings = settings_without_attention(warp, uncertainty);
             let none: &[DescriptorGrid] = &[];
             prepare(descriptor, None, live.clone(), reference.clone(), none, &settings, &mut Timings::default())
                 .unwrap()
@@ -333,20 +333,10 @@ mod tests {
     fn no_change_is_claimed_where_the_reference_has_no_content() {
         let models = Models::load(&inference_config()).unwrap();
         let (descriptor, detector) = (models.descriptor.as_ref().unwrap(), models.detector.as_ref().unwrap());
-        let block = |x: usize, y: usize| ((x / 6).wrapping_mul(73_856_093) ^ (y / 6).wrapping_mul(19_349_663)) % 97;
-        let frame = |dx: usize| RgbImage::from_fn(640, 480, |x, y| [block(x + dx, y) as f32 / 96.0; 3]);
         // The live frame sees 12 px further right than the reference: its last columns are out of view.
-        let (live, reference) = (frame(12), frame(0));
+        let (live, reference) = (blocks(12), blocks(0));
         for uncertainty in [false, true] {
-            let settings = Settings {
-                stages: StageSwitches { warp: true, attention: false, uncertainty },
-                polarity: Polarity::None,
-                threshold: 0.5,
-                min_region_area: 1,
-                matched: 0,
-                attention: AttentionParams::default(),
-                views: None,
-            };
+            let settings = settings_without_attention(true, uncertainty);
             let none: &[DescriptorGrid] = &[];
             let mut timings = Timings::default();
             let mut prepared =
