@@ -77,8 +77,9 @@ VPY         := $(VENV)/bin/python
 CHANGEDET   ?= $(CARGO) run --quiet --release --bin changedet --
 SIM         ?= $(CHANGEDET) sim
 MODEL_DATA  ?= $(CURDIR)/data/training
-# Extra flags of every `changedet preprocess` below: `PREPROCESS_FLAGS=--camera` makes stage 1 use the data
-# set's camera, as the service does on a site created with it (give such data its own MODEL_DATA).
+# Extra flags of the training data's `changedet preprocess` (not of the pre-test diagnosis below):
+# `PREPROCESS_FLAGS=--camera` makes stage 1 use the data set's camera, as the service does on a site created
+# with it (give such data its own MODEL_DATA).
 PREPROCESS_FLAGS ?=
 CKPT        ?= $(MODEL_DATA)/checkpoints
 

@@ -1,7 +1,8 @@
 """What a perfect stage 1 could buy an exported detector on a domain: a diagnosis, not part of training.
 
 Scores the detector on a ``changedet preprocess`` output as the service scores it (its input size, its
-attention polarity, the probability at its default threshold, pixels pooled over the domain), each live
+attention polarity, the probability at its default threshold, pixels pooled over the domain; but without
+the service's zero where the warped reference has no content, which ``preprocess`` does not write), each live
 frame with two references:
 
 - ``service``: the warped reference the service computed (``warped.png``);
