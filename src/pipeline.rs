@@ -221,13 +221,17 @@ pub fn detect(
     let prob = timings.time("detector", || detector.predict(&prepared.live, &prepared.warped, &attention))?;
     timings.time("postprocess", || {
         let prob = into_size(prob, w, h);
-        let confidence = GrayImage::from_fn_par(w, h, |x, y| {
-            let certainty = prepared.uncertainty.as_ref().map_or(1.0, |u| 1.0 - u.get(x, y));
-            match prepared.seen.as_ref().is_none_or(|seen| seen.get(x, y)) {
-                true => prob.get(x, y) * certainty,
-                false => 0.0,
-            }
-        });
+        // Without warping there is neither, and the probability is the confidence as it is.
+        let confidence = match (&prepared.uncertainty, &prepared.seen) {
+            (None, None) => prob,
+            (uncertainty, seen) => GrayImage::from_fn_par(w, h, |x, y| {
+                let certainty = uncertainty.as_ref().map_or(1.0, |u| 1.0 - u.get(x, y));
+                match seen.as_ref().is_none_or(|seen| seen.get(x, y)) {
+                    true => prob.get(x, y) * certainty,
+                    false => 0.0,
+                }
+            }),
+        };
         let confidence = into_size(confidence, size.0, size.1);
         let (regions, mask) = regions(&confidence, settings.threshold, settings.min_region_area);
         Ok(Detected { confidence, mask, regions, attention: prepared.attention.clone() })
@@ -353,8 +357,9 @@ mod tests {
             // The product's certainty is 0 there already; the detector's probability alone is not.
             let claimed = unseen.iter().filter(|&&(x, y)| without.get(x, y) > 0.0).count();
             assert_eq!(claimed > 0, !uncertainty, "{claimed} pixels with the uncertainty product {uncertainty}");
-            let in_view = |x: usize, y: usize| seen.get(x, y);
-            assert!((0..480).all(|y| (0..640).filter(|&x| in_view(x, y)).all(|x| with.get(x, y) == without.get(x, y))));
+            assert!(
+                (0..480).all(|y| (0..640).filter(|&x| seen.get(x, y)).all(|x| with.get(x, y) == without.get(x, y)))
+            );
         }
     }
 }

@@ -194,7 +194,8 @@ def main(argv: list[str] | None = None) -> None:
         half_lengths = sorted({m["sequence_half_length"] for _, m in sites})
         # Stage 1 with the data set's camera (`preprocess --camera`) is another input distribution: the
         # sites of one model all have it or all lack it, and its label says which.
-        cameras = {bool(m.get("camera", False)) for _, m in sites + ([(None, val_manifest)] if info_val else [])}
+        manifests = [m for _, m in sites] + ([val_manifest] if args.val_preprocessed is not None else [])
+        cameras = {bool(m.get("camera", False)) for m in manifests}
         if len(cameras) > 1:
             p.error("--preprocessed / --val-preprocessed: some outputs were preprocessed with --camera, some without")
         flag = " --camera" if cameras == {True} else ""
