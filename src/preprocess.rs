@@ -10,6 +10,9 @@
 //! - `warped.png`: the matched reference warped onto the live view (8-bit RGB,
 //!   the working size; black where it has no correspondence),
 //! - `uncertainty.png`: the alignment uncertainty (8-bit, 255 = 1),
+//! - `seen.png`: where the warped reference has content (255) and where its
+//!   correspondence leaves the reference (0); the service claims no change
+//!   there, so offline scoring must not either,
 //! - `attention_inliers.png`, `attention_unexplained.png`: the attention grid
 //!   in both polarities (8-bit, 255 = attend, grid size),
 //!
@@ -39,7 +42,7 @@ use crate::vision::attention::Polarity;
 use crate::vision::{DescriptorGrid, Mask, RgbImage};
 
 /// Format of `preprocess.json`.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Arguments of `changedet preprocess`.
 #[derive(Debug, Clone, clap::Args)]
@@ -79,6 +82,7 @@ struct FrameRecord {
     sequence_len: usize,
     warped: String,
     uncertainty: String,
+    seen: String,
     attention_inliers: String,
     attention_unexplained: String,
 }
@@ -171,6 +175,7 @@ fn write_outputs(dir: &Path, prepared: &Prepared) -> Result<()> {
     crate::sim::dataset::write_rgb(&dir.join("warped.png"), w as u32, h as u32, prepared.warped.to_rgb8())?;
     let uncertainty = prepared.uncertainty.as_ref().context("preprocess runs stage 1 with its uncertainty")?;
     write_gray(&dir.join("uncertainty.png"), w, h, uncertainty.to_unit8())?;
+    write_mask(&dir.join("seen.png"), prepared.seen.as_ref().context("preprocess warps the reference")?)?;
     write_mask(&dir.join("attention_inliers.png"), &prepared.attention_with(Polarity::Inliers))?;
     write_mask(&dir.join("attention_unexplained.png"), &prepared.attention_with(Polarity::Unexplained))
 }
@@ -264,6 +269,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
                 sequence_len: sequence.len(),
                 warped: format!("{rel}/warped.png"),
                 uncertainty: format!("{rel}/uncertainty.png"),
+                seen: format!("{rel}/seen.png"),
                 attention_inliers: format!("{rel}/attention_inliers.png"),
                 attention_unexplained: format!("{rel}/attention_unexplained.png"),
             });

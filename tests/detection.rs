@@ -664,6 +664,17 @@ async fn preprocess_writes_what_the_service_computes() {
     let first = &frames[0];
     assert_eq!((read(&first["warped"]).width(), read(&first["warped"]).height()), (640, 480));
     assert_eq!((read(&first["uncertainty"]).width(), read(&first["uncertainty"]).height()), (640, 480));
+    // `seen` is the warp's validity: 0 exactly where the warped reference is black (no correspondence).
+    let seen = read(&first["seen"]).into_luma8();
+    assert_eq!(seen.dimensions(), (640, 480));
+    assert!(seen.pixels().all(|p| p.0[0] == 0 || p.0[0] == 255));
+    assert!(seen.pixels().filter(|p| p.0[0] == 255).count() > 640 * 480 / 2, "the reference sees most of the view");
+    let warped = read(&first["warped"]).into_rgb8();
+    for (s, w) in seen.pixels().zip(warped.pixels()) {
+        if s.0[0] == 0 {
+            assert_eq!(w.0, [0, 0, 0], "an unseen pixel of the warped reference has content");
+        }
+    }
     let preprocessed = read(&first["attention_inliers"]).into_luma8();
     assert_eq!(preprocessed.dimensions(), (40, 30));
     // A second run into the same folder is refused unless asked to replace it.

@@ -1,11 +1,11 @@
 """What a perfect stage 1 could buy an exported detector on a domain: a diagnosis, not part of training.
 
 Scores the detector on a ``changedet preprocess`` output as the service scores it (its input size, its
-attention polarity, the probability at its default threshold, pixels pooled over the domain; but without
-the service's zero where the warped reference has no content, which ``preprocess`` does not write), each live
+attention polarity, the probability at its default threshold, pixels pooled over the domain), each live
 frame with two references:
 
-- ``service``: the warped reference the service computed (``warped.png``);
+- ``service``: the warped reference the service computed (``warped.png``), with the service's zero where
+  it has no content (``seen.png``);
 - ``true_warp``: the matched reference resampled at the simulator's ground-truth flow (depth and true
   poses, so a perfect alignment), black only where that flow leaves the reference;
 
@@ -70,8 +70,11 @@ def bound(
             keep = seen | truth
             live_t = sample.live[None].float() / 255.0
             att = sample.attention[None]
-            for name, reference in (("service", sample.reference[None].float() / 255.0), ("true_warp", warped)):
+            service = (sample.reference[None].float() / 255.0, sample.seen)
+            for name, (reference, valid) in (("service", service), ("true_warp", (warped, None))):
                 pred = model(live_t, reference, att)[0, 0] >= threshold
+                if valid is not None:
+                    pred = pred & valid
                 for variant, p in ((name, pred), (f"{name}+unseen_removed", pred & keep)):
                     c = counts[variant]
                     c[0] += int((p & truth).sum())

@@ -51,7 +51,7 @@ def rescore(model: Path, val_preprocessed: Path, domains: list[str], out: Path, 
     meta = {p.key: p.value for p in proto.metadata_props}
     val, manifest = preprocessed.detector_samples(model, meta, val_preprocessed, domains)
     measured = pixel_metrics(
-        OnnxDetector(model, threads), val, batch, preprocessed.collate, preprocessed.certainty
+        OnnxDetector(model, threads), val, batch, preprocessed.collate, preprocessed.certainty, preprocessed.seen
     )
     metrics = {
         **json.loads(meta.get("changedet.metrics", "{}")),

@@ -99,8 +99,11 @@ def _prf(tp: int, fp: int, fn: int) -> dict[str, float]:
     return {"precision": precision, "recall": recall, "f1": 2 * precision * recall / max(precision + recall, 1e-12)}
 
 
-def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, certainty=None) -> dict:
+def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, certainty=None, seen=None) -> dict:
     """Pooled pixel precision/recall/F1 at 0.5 and at the F1-maximising threshold of ``THRESHOLDS``.
+
+    With ``seen`` (samples → [N,H,W] bool) every score is 0 where it is false, as the service scores 0 where
+    the warped reference has no content (``src/pipeline.rs``), so the thresholds are chosen on what it serves.
 
     With ``certainty`` (samples → [N,H,W] of 1 − u) both scores the service can threshold are measured: the
     probability times the alignment certainty (``with_uncertainty``, the paper's product) and the
@@ -114,6 +117,8 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, ce
         for i in range(0, len(samples), batch):
             live, ref, att, mask = collate(samples[i : i + batch])
             prob = model(live, ref, att)[:, 0]
+            if seen is not None:
+                prob = prob * seen(samples[i : i + batch])
             scores = {"without_uncertainty": prob}
             if certainty is not None:
                 scores["with_uncertainty"] = prob * certainty(samples[i : i + batch])
@@ -188,7 +193,7 @@ def main(argv: list[str] | None = None) -> None:
             train = [s for samples, _ in sites for s in samples]
             val, val_manifest = load(args.val_preprocessed)
             info_val = {"val_data": val_manifest["dataset"], "val_data_seed": val_manifest["dataset_seed"]}
-        collate, certainty = preprocessed.collate, preprocessed.certainty
+        collate, certainty, seen = preprocessed.collate, preprocessed.certainty, preprocessed.seen
         data = [m["dataset"] for _, m in sites]
         data_seed = [m["dataset_seed"] for _, m in sites]
         half_lengths = sorted({m["sequence_half_length"] for _, m in sites})
@@ -211,7 +216,7 @@ def main(argv: list[str] | None = None) -> None:
         grid = cfg.attention_grid
         train = gt_flow.gt_flow_samples(dataset, domains, live_runs - {args.val_run}, cfg.input_size, grid)
         val = gt_flow.gt_flow_samples(dataset, domains, {args.val_run}, cfg.input_size, grid)
-        collate, certainty = gt_flow.collate, None
+        collate, certainty, seen = gt_flow.collate, None, None
         data, data_seed, label, polarity = str(args.data), dataset.seed, DEV_LABEL, "none"
         info_val = {}
     if not train or not val:
@@ -269,7 +274,7 @@ def main(argv: list[str] | None = None) -> None:
             break
     bar.close()
     if step >= args.steps:
-        metrics = {"val": pixel_metrics(model, val, args.batch, collate, certainty), "steps": step}
+        metrics = {"val": pixel_metrics(model, val, args.batch, collate, certainty, seen), "steps": step}
         write_json(args.run / "metrics.json", metrics)
         log.info("done at step %d: %s", step, metrics)
 

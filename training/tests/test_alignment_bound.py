@@ -41,6 +41,7 @@ def test_a_detector_that_marks_differences_loses_its_false_changes_with_the_true
         run=live.run,
         domain=live.domain,
         certainty=torch.full(mask.shape, 255, dtype=torch.uint8),
+        seen=torch.ones(mask.shape, dtype=torch.bool),
     )
     figures = bound(differs, [sample], [(live, ref)], ds.camera, threshold=0.5)
     assert figures["service"]["fp"] > 5 * figures["true_warp"]["fp"]

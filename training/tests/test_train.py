@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import torch
 
 from changedet_training import train_descriptor, train_detector
@@ -69,9 +70,10 @@ def test_detector_training_runs_resumes_and_reports_metrics(tiny_dataset, tmp_pa
     assert metrics["steps"] == 2 and metrics["val"]["frames"] == 1
 
 
-def fake_preprocess(dataset_root, out):
+def fake_preprocess(dataset_root, out, camera=False):
     """A ``changedet preprocess`` output for the tiny data set: the warped reference is the live frame itself,
-    the inlier grid is the top half of the cells (the unexplained grid its complement)."""
+    the inlier grid is the top half of the cells (the unexplained grid its complement), and the reference
+    has no content in the leftmost 8 pixel columns."""
     import numpy as np
     from PIL import Image
 
@@ -83,6 +85,9 @@ def fake_preprocess(dataset_root, out):
             (out / rel).mkdir(parents=True)
             Image.fromarray(f.rgb()).save(out / rel / "warped.png")
             Image.fromarray(np.zeros(f.rgb().shape[:2], np.uint8)).save(out / rel / "uncertainty.png")
+            seen = np.full(f.rgb().shape[:2], 255, np.uint8)
+            seen[:, :8] = 0
+            Image.fromarray(seen).save(out / rel / "seen.png")
             inliers = np.zeros((30, 40), np.uint8)
             inliers[:15] = 255
             Image.fromarray(inliers).save(out / rel / "attention_inliers.png")
@@ -94,16 +99,17 @@ def fake_preprocess(dataset_root, out):
                     "index": f.index,
                     "reference": ["ref00", 0],
                     "sequence_len": 1,
-                    **{k: f"{rel}/{k}.png" for k in ("warped", "uncertainty")},
+                    **{k: f"{rel}/{k}.png" for k in ("warped", "uncertainty", "seen")},
                     **{f"attention_{p}": f"{rel}/attention_{p}.png" for p in ("inliers", "unexplained")},
                 }
             )
     manifest = {
-        "format_version": 1,
+        "format_version": 2,
         "dataset": str(dataset_root),
         "dataset_seed": 7,
         "working_size": [192, 128],
         "sequence_half_length": 0,
+        "camera": camera,
         "descriptor_sha256": "test",
         "frames": records,
         "unpaired": {},
@@ -119,6 +125,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     samples, _ = preprocessed.load_samples(pre, ["flooring"], "inliers", (128, 192), (30, 40))
     assert len(samples) == 3 and float(samples[0].attention[0, :15].min()) == 1.0
     assert float(samples[0].attention[0, 15:].max()) == 0.0
+    assert not samples[0].seen[:, :8].any() and samples[0].seen[:, 8:].all()
     baseline, _ = preprocessed.load_samples(pre, ["flooring"], "none", (128, 192), (30, 40))
     assert all(bool((s.attention == 1).all()) for s in baseline)
     run = tmp_path / "det"
@@ -165,6 +172,23 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert info["augment"]["deform"] == 0.25 and info["augment"]["relight"] == 0.5, "the tried options reach the run"
 
 
+def test_a_detector_trains_on_one_stage_1_and_says_which(tiny_dataset, tmp_path, capsys):
+    """Outputs preprocessed with the data set's camera (``--camera``) are another input distribution: one
+    model's sites all have it or all lack it, and its label names it."""
+    with_camera, without = tmp_path / "pre-camera", tmp_path / "pre"
+    fake_preprocess(tiny_dataset, with_camera, camera=True)
+    fake_preprocess(tiny_dataset, without)
+    args = ["--warp", "pipeline", "--polarity", "unexplained", "--domains", "flooring", "--batch", "1", "--steps", "1"]
+    mixed = ["--preprocessed", str(with_camera), "--val-preprocessed", str(without), "--run", str(tmp_path / "mix")]
+    with pytest.raises(SystemExit):
+        train_detector.main(args + mixed)
+    assert "some outputs were preprocessed with --camera, some without" in capsys.readouterr().err
+    run = tmp_path / "det-camera"
+    train_detector.main(args + ["--preprocessed", str(with_camera), "--val-run", "live01", "--run", str(run)])
+    info = torch.load(run / "last.pt", weights_only=False)["extra"]
+    assert info["label"].startswith("pipeline: changedet preprocess --camera (T=0)"), info["label"]
+
+
 def test_validation_chooses_the_scoring_as_well_as_the_threshold():
     """When the alignment certainty is low exactly on the changes, the product hides them: validation
     must then choose the probability alone, with its own threshold."""
@@ -189,6 +213,28 @@ def test_validation_chooses_the_scoring_as_well_as_the_threshold():
     # Without a certainty (the GT-flow source) there is one scoring.
     val = train_detector.pixel_metrics(Oracle(), samples, 2, collate)
     assert "uncertainty_product" not in val and val["at_threshold"]["f1"] == 1.0
+
+
+def test_validation_scores_zero_where_the_reference_has_no_content():
+    """The service claims no change where the warped reference is empty; validation must score the same,
+    or its threshold is chosen on detections the service never makes."""
+    truth = torch.zeros(2, 8, 8)
+    truth[:, 2:5, 2:5] = 1
+    unseen = torch.zeros(2, 8, 8, dtype=torch.bool)
+    unseen[:, :, 6:] = True
+
+    class FiresOutOfView(torch.nn.Module):
+        def forward(self, live, ref, att):
+            return (0.1 + 0.8 * (truth[: live.shape[0]].bool() | unseen[: live.shape[0]]).float()).unsqueeze(1)
+
+    samples = [0, 1]
+    collate = lambda batch: (torch.zeros(len(batch), 3, 8, 8), None, None, truth[: len(batch)])
+    certain = lambda b: torch.ones(len(b), 8, 8)
+    raw = train_detector.pixel_metrics(FiresOutOfView(), samples, 2, collate, certain)
+    assert raw["without_uncertainty"]["at_threshold"]["precision"] < 0.5
+    ruled = train_detector.pixel_metrics(FiresOutOfView(), samples, 2, collate, certain, lambda b: ~unseen[: len(b)])
+    for scoring in ("with_uncertainty", "without_uncertainty"):
+        assert ruled[scoring]["at_threshold"]["f1"] == 1.0, scoring
 
 
 def test_rescore_rewrites_the_scoring_of_an_exported_detector_and_keeps_its_weights(tiny_dataset, tmp_path):

@@ -1,10 +1,12 @@
 """Training samples from ``changedet preprocess``: what the service computes, read back from disk.
 
 ``preprocess.json`` (written by ``src/preprocess.rs``) lists every paired live frame with the files of its
-warped reference, uncertainty and attention grid in both polarities; the live frame and its ground-truth
-mask stay in the simulator data set the manifest names. The alignment uncertainty is read too: the service thresholds prob · (1 − u), so the
-validation threshold is chosen on that (``train_detector.pixel_metrics``). Images are stored as uint8 and converted per batch,
-so a few thousand samples fit in memory.
+warped reference, uncertainty, validity (``seen``) and attention grid in both polarities; the live frame and
+its ground-truth mask stay in the simulator data set the manifest names. The alignment uncertainty and the
+validity are read too: the service thresholds prob · (1 − u) or prob alone, and sets both to 0 where the
+warped reference has no content, so the validation threshold is chosen on the same scores
+(``train_detector.pixel_metrics``). Images are stored as uint8 and converted per batch, so a few thousand
+samples fit in memory.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from torch.nn import functional as F
 
 from .sim import Dataset
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 POLARITIES = ("inliers", "unexplained", "none")
 
 
@@ -33,6 +35,7 @@ class StoredSample:
     run: str
     domain: str
     certainty: torch.Tensor  # [H,W] uint8, 255·(1 − alignment uncertainty): what the service multiplies in
+    seen: torch.Tensor  # [H,W] bool, where the warped reference has content: the service scores 0 elsewhere
 
 
 def _resize_u8(image: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
@@ -57,7 +60,7 @@ def load_samples(
         raise ValueError(f"polarity must be one of {POLARITIES}, got {polarity!r}")
     manifest = json.loads((root / "preprocess.json").read_text())
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{root}: preprocess format {manifest.get('format_version')!r}, this reader knows 1")
+        raise ValueError(f"{root}: preprocess format {manifest.get('format_version')!r}, this reader knows {FORMAT_VERSION}")
     dataset = Dataset.load(manifest["dataset"])
     frames = {(f.domain, f.run, f.index): f for d in dataset.domains.values() for r in d.runs for f in r.frames}
     samples = []
@@ -82,6 +85,7 @@ def load_samples(
                 run=rec["run"],
                 domain=rec["domain"],
                 certainty=_resize_u8(255 - np.asarray(Image.open(root / rec["uncertainty"]).convert("L")), size),
+                seen=_resize_mask(np.asarray(Image.open(root / rec["seen"]).convert("L")) > 127, size).bool(),
             )
         )
     return samples, manifest
@@ -106,6 +110,11 @@ def detector_samples(
 def certainty(samples: list[StoredSample]) -> torch.Tensor:
     """[N,H,W] in [0,1]: 1 − the alignment uncertainty, the factor the service multiplies the probability by."""
     return torch.stack([s.certainty for s in samples]).float() / 255.0
+
+
+def seen(samples: list[StoredSample]) -> torch.Tensor:
+    """[N,H,W] bool: where the warped reference has content, the only pixels the service can call changed."""
+    return torch.stack([s.seen for s in samples])
 
 
 def collate(samples: list[StoredSample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
