@@ -77,10 +77,11 @@ VPY         := $(VENV)/bin/python
 CHANGEDET   ?= $(CARGO) run --quiet --release --bin changedet --
 SIM         ?= $(CHANGEDET) sim
 MODEL_DATA  ?= $(CURDIR)/data/training
-# Extra flags of the training data's `changedet preprocess` (not of the pre-test diagnosis below):
-# `PREPROCESS_FLAGS=--camera` makes stage 1 use the data set's camera, as the service does on a site created
-# with it (give such data its own MODEL_DATA).
-PREPROCESS_FLAGS ?=
+# Extra flags of the training data's `changedet preprocess` (not of the pre-test diagnosis below). The
+# shipped detector is trained on `--camera` data: stage 1 uses the data set's camera, as the service does on
+# a site created with it (models/README.md says why). `PREPROCESS_FLAGS=` trains on the plain DIS warp
+# (give such data its own MODEL_DATA: one model's sites must all have the camera or all lack it).
+PREPROCESS_FLAGS ?= --camera
 CKPT        ?= $(MODEL_DATA)/checkpoints
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
