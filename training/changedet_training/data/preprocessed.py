@@ -60,7 +60,8 @@ def load_samples(
         raise ValueError(f"polarity must be one of {POLARITIES}, got {polarity!r}")
     manifest = json.loads((root / "preprocess.json").read_text())
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{root}: preprocess format {manifest.get('format_version')!r}, this reader knows {FORMAT_VERSION}")
+        found = manifest.get("format_version")
+        raise ValueError(f"{root}: preprocess format {found!r}, this reader knows {FORMAT_VERSION}")
     dataset = Dataset.load(manifest["dataset"])
     frames = {(f.domain, f.run, f.index): f for d in dataset.domains.values() for r in d.runs for f in r.frames}
     samples = []
