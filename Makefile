@@ -96,7 +96,7 @@ $(VPY): training/requirements.txt
 
 models-env: $(VPY) ## Python virtual environment for training/ (PyTorch, ~7 GB with its CUDA libraries)
 
-training-test: $(VPY) ## Fast tests of training/ (pytest; 16 s idle, ~3 min under load)
+training-test: $(VPY) ## Fast tests of training/ (pytest; 30 s idle, ~3 min under load)
 	cd training && $(VPY) -m pytest -q
 
 fixtures: $(VPY) ## Rewrite the contract fixture models that the Rust tests load (tests/fixtures/)
