@@ -669,6 +669,8 @@ async fn preprocess_writes_what_the_service_computes() {
     assert_eq!(seen.dimensions(), (640, 480));
     assert!(seen.pixels().all(|p| p.0[0] == 0 || p.0[0] == 255));
     assert!(seen.pixels().filter(|p| p.0[0] == 255).count() > 640 * 480 / 2, "the reference sees most of the view");
+    // The first live frame is off its reference's pose (seeded data), so part of its view is not seen.
+    assert!(seen.pixels().any(|p| p.0[0] == 0), "the warp leaves the reference somewhere");
     let warped = read(&first["warped"]).into_rgb8();
     for (s, w) in seen.pixels().zip(warped.pixels()) {
         if s.0[0] == 0 {
@@ -690,13 +692,24 @@ async fn preprocess_writes_what_the_service_computes() {
         .find(|(run, f)| *run == first["run"] && f.index as u64 == first["index"])
         .unwrap()
         .1;
-    let options = json!({"polarity": "inliers", "return_attention": true, "pairing": {"sequence_half_length": 1}});
+    let options = json!({
+        "polarity": "inliers", "return_attention": true, "return_probability": true,
+        "pairing": {"sequence_half_length": 1}
+    });
     let (status, body) = detect(&server, &frame, options).await;
     assert_eq!(status, 201, "{body}");
     assert_eq!(body["reference"]["index"], first["reference"][1]);
     let served: Vec<u8> =
         body["attention"]["cells"].as_array().unwrap().iter().map(|c| c.as_u64().unwrap() as u8 * 255).collect();
     assert_eq!(served, preprocessed.into_raw());
+    // The service claims nothing where preprocess says the reference has no content (same warp).
+    let probability = png_field(&body, "probability_png");
+    assert_eq!(probability.dimensions(), seen.dimensions());
+    for (s, p) in seen.pixels().zip(probability.pixels()) {
+        if s.0[0] == 0 {
+            assert_eq!(p.0[0], 0, "a served probability where preprocess found no reference content");
+        }
+    }
     server.stop().await;
 }
 
