@@ -225,11 +225,10 @@ pub fn detect(
         let confidence = match (&prepared.uncertainty, &prepared.seen) {
             (None, None) => prob,
             (uncertainty, seen) => GrayImage::from_fn_par(w, h, |x, y| {
-                let certainty = uncertainty.as_ref().map_or(1.0, |u| 1.0 - u.get(x, y));
-                match seen.as_ref().is_none_or(|seen| seen.get(x, y)) {
-                    true => prob.get(x, y) * certainty,
-                    false => 0.0,
+                if seen.as_ref().is_some_and(|seen| !seen.get(x, y)) {
+                    return 0.0;
                 }
+                prob.get(x, y) * uncertainty.as_ref().map_or(1.0, |u| 1.0 - u.get(x, y))
             }),
         };
         let confidence = into_size(confidence, size.0, size.1);

@@ -670,13 +670,11 @@ async fn preprocess_writes_what_the_service_computes() {
     assert!(seen.pixels().all(|p| p.0[0] == 0 || p.0[0] == 255));
     assert!(seen.pixels().filter(|p| p.0[0] == 255).count() > 640 * 480 / 2, "the reference sees most of the view");
     // The first live frame is off its reference's pose (seeded data), so part of its view is not seen.
-    assert!(seen.pixels().any(|p| p.0[0] == 0), "the warp leaves the reference somewhere");
+    let unseen: Vec<(u32, u32)> =
+        seen.enumerate_pixels().filter(|(_, _, p)| p.0[0] == 0).map(|(x, y, _)| (x, y)).collect();
+    assert!(!unseen.is_empty(), "the warp leaves the reference somewhere");
     let warped = read(&first["warped"]).into_rgb8();
-    for (s, w) in seen.pixels().zip(warped.pixels()) {
-        if s.0[0] == 0 {
-            assert_eq!(w.0, [0, 0, 0], "an unseen pixel of the warped reference has content");
-        }
-    }
+    assert!(unseen.iter().all(|&(x, y)| warped.get_pixel(x, y).0 == [0, 0, 0]), "an unseen pixel has content");
     let preprocessed = read(&first["attention_inliers"]).into_luma8();
     assert_eq!(preprocessed.dimensions(), (40, 30));
     // A second run into the same folder is refused unless asked to replace it.
@@ -705,11 +703,10 @@ async fn preprocess_writes_what_the_service_computes() {
     // The service claims nothing where preprocess says the reference has no content (same warp).
     let probability = png_field(&body, "probability_png");
     assert_eq!(probability.dimensions(), seen.dimensions());
-    for (s, p) in seen.pixels().zip(probability.pixels()) {
-        if s.0[0] == 0 {
-            assert_eq!(p.0[0], 0, "a served probability where preprocess found no reference content");
-        }
-    }
+    assert!(
+        unseen.iter().all(|&(x, y)| probability.get_pixel(x, y).0[0] == 0),
+        "a served probability where preprocess found no reference content"
+    );
     server.stop().await;
 }
 

@@ -70,8 +70,8 @@ def bound(
             keep = seen | truth
             live_t = sample.live[None].float() / 255.0
             att = sample.attention[None]
-            service = (sample.reference[None].float() / 255.0, sample.seen)
-            for name, (reference, valid) in (("service", service), ("true_warp", (warped, None))):
+            service = sample.reference[None].float() / 255.0
+            for name, reference, valid in (("service", service, sample.seen), ("true_warp", warped, None)):
                 pred = model(live_t, reference, att)[0, 0] >= threshold
                 if valid is not None:
                     pred = pred & valid

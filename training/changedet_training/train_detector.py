@@ -115,13 +115,14 @@ def pixel_metrics(model: torch.nn.Module, samples: list, batch: int, collate, ce
     model.eval()
     with torch.no_grad():
         for i in range(0, len(samples), batch):
-            live, ref, att, mask = collate(samples[i : i + batch])
+            chunk = samples[i : i + batch]
+            live, ref, att, mask = collate(chunk)
             prob = model(live, ref, att)[:, 0]
             if seen is not None:
-                prob = prob * seen(samples[i : i + batch])
+                prob = prob * seen(chunk)
             scores = {"without_uncertainty": prob}
             if certainty is not None:
-                scores["with_uncertainty"] = prob * certainty(samples[i : i + batch])
+                scores["with_uncertainty"] = prob * certainty(chunk)
             truth = mask.bool()
             for name, by_threshold in counts.items():
                 for t, c in by_threshold.items():
