@@ -105,6 +105,12 @@ fn homogeneous(x: [f64; 2]) -> Vector3<f64> {
     Vector3::new(x[0], x[1], 1.0)
 }
 
+/// The numerator of [`Geometry::inverse_depth`] for the point at infinite depth `a` (`K R K⁻¹ x̃`), the
+/// baseline `kt` and the reference point `y`: linear in `kt`.
+fn depth_numerator(a: &Vector3<f64>, kt: &Vector3<f64>, y: [f64; 2]) -> f64 {
+    (0..2).map(|i| (kt[i] - y[i] * kt[2]) * (y[i] * a[2] - a[i])).sum()
+}
+
 impl Geometry {
     /// Live pose → reference pose.
     pub fn new(camera: &Camera, live: PlanarPose, reference: PlanarPose) -> Self {
@@ -139,23 +145,32 @@ impl Geometry {
         self.project(x, 0.0).map_or(f64::INFINITY, |p| (p[0] - y[0]).hypot(p[1] - y[1]))
     }
 
-    /// `Σ min(d², τ²)` of the matches' epipolar distances `d`: the pose search's cost of a pose.
+    /// `Σ min(d², τ²)` of the matches' epipolar distances `d`, a match behind the cameras (negative
+    /// inverse depth) costing `τ²`: the pose search's cost of a pose. The lines alone cannot tell the
+    /// baseline from its opposite, which puts every match behind the cameras.
     pub fn truncated_fit(&self, matches: &[Match], tau2: f64) -> f64 {
-        matches.iter().map(|&(x, y)| self.epipolar_distance(x, y).powi(2).min(tau2)).sum()
+        let cost = |&(x, y): &Match| match self.depth_sign(x, y) < 0.0 {
+            true => tau2,
+            false => self.epipolar_distance(x, y).powi(2).min(tau2),
+        };
+        matches.iter().map(cost).sum()
     }
 
-    /// The match `x → y`'s epipolar residual as the live pose's position moves by `(i·step_x, j·step_y)`,
-    /// the yaw kept: the baseline `K t` is affine in the position and the line `K t × K R K⁻¹ x̃` is then
-    /// affine too, so a pose search evaluates a whole grid of positions from these nine numbers. They are
-    /// `d`, `lx` and `ly`, each as its value here and its steps along x and y; at `(i, j)` the squared
-    /// distance is `d² / (lx² + ly²)` of the affine values `v₀ + i·v_x + j·v_y`. `steps` are
-    /// [`Geometry::baseline_steps`].
-    pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> [f64; 9] {
+    /// The match `x → y`'s epipolar residual and depth sign as the live pose's position moves by
+    /// `(i·step_x, j·step_y)`, the yaw kept: the baseline `K t` is affine in the position, and the line
+    /// `K t × K R K⁻¹ x̃` and the numerator of [`Geometry::inverse_depth`] are then affine too, so a pose
+    /// search evaluates a whole grid of positions from these twelve numbers. They are `d`, `lx`, `ly` and
+    /// `s`, each as its value here and its steps along x and y; at `(i, j)` the squared distance is
+    /// `d² / (lx² + ly²)` of the affine values `v₀ + i·v_x + j·v_y`, and the match lies behind the cameras
+    /// where `s < 0`. `steps` are [`Geometry::baseline_steps`].
+    pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> [f64; 12] {
         let a = self.h_inf * homogeneous(x);
-        let lines = [self.kt.cross(&a), steps.0.cross(&a), steps.1.cross(&a)];
+        let baselines = [self.kt, steps.0, steps.1];
+        let lines = baselines.map(|b| b.cross(&a));
+        let sign = baselines.map(|b| depth_numerator(&a, &b, y));
         let y = homogeneous(y);
         let [d, lx, ly] = [lines.map(|l| l.dot(&y)), lines.map(|l| l[0]), lines.map(|l| l[1])];
-        [d[0], d[1], d[2], lx[0], lx[1], lx[2], ly[0], ly[1], ly[2]]
+        [d[0], d[1], d[2], lx[0], lx[1], lx[2], ly[0], ly[1], ly[2], sign[0], sign[1], sign[2]]
     }
 
     /// `K t`: how a live pixel moves in the reference per unit of inverse depth.
@@ -176,13 +191,14 @@ impl Geometry {
     /// equations, cross-multiplied).
     pub fn inverse_depth(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
         let a = self.h_inf * homogeneous(x);
-        let (mut num, mut den) = (0.0, 0.0);
-        for i in 0..2 {
-            let m = self.kt[i] - y[i] * self.kt[2];
-            num += m * (y[i] * a[2] - a[i]);
-            den += m * m;
-        }
-        if den < 1e-12 { 0.0 } else { num / den }
+        let den: f64 = (0..2).map(|i| (self.kt[i] - y[i] * self.kt[2]).powi(2)).sum();
+        if den < 1e-12 { 0.0 } else { depth_numerator(&a, &self.kt, y) / den }
+    }
+
+    /// A number of the sign of the match `x → y`'s inverse depth ([`Geometry::inverse_depth`], whose
+    /// denominator is never negative): negative behind the cameras.
+    fn depth_sign(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
+        depth_numerator(&(self.h_inf * homogeneous(x)), &self.kt, y)
     }
 
     /// Where live pixel `x` at inverse depth `rho` lands in the reference; `None` behind it.

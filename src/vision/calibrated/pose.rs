@@ -2,11 +2,14 @@
 //!
 //! SLAM poses are a few centimetres and a fraction of a degree off (the simulator's `PoseNoise`: 3 cm,
 //! 0.5° per pose), which at a metre's depth is several pixels; the matches see the error, since with the
-//! right pose they lie on their epipolar lines. The cost is truncated (a wrong match costs at most `τ²`)
-//! and searched on grids rather than descended, because it has many local minima where DIS is wrong on a
-//! repeated texture. A grid holds some 14 000 poses, so its cost is evaluated from each match's residual
-//! as an affine function of the position ([`Geometry::residual_terms`]), eight matches at a time in `f32`,
-//! rather than from a geometry per pose.
+//! right pose they lie on their epipolar lines. The lines alone cannot tell a baseline from its opposite,
+//! and a baseline of a few centimetres lies within the SLAM error of its opposite (the sim-test store's
+//! second run, `docs/results.md`, twenty-sixth session), so a match that a pose puts behind the cameras
+//! counts as wrong. The cost is truncated (a wrong match costs `τ²`) and searched on grids rather than
+//! descended, because it has many local minima where DIS is wrong on a repeated texture. A grid holds
+//! some 14 000 poses, so its cost is evaluated from each match's residual as an affine function of the
+//! position ([`Geometry::residual_terms`]), eight matches at a time in `f32`, rather than from a geometry
+//! per pose.
 
 use rayon::prelude::*;
 
@@ -55,7 +58,8 @@ const STAGES: [Stage; 3] = [
 ];
 
 /// The live pose, corrected from `slam` so that `matches` lie on their epipolar lines: grid searches of
-/// (δx, δy, δyaw), each finer and around the last one's best, of `Σ min(d², τ²)` plus
+/// (δx, δy, δyaw), each finer and around the last one's best, of `Σ min(d², τ²)` (`τ²` for a match behind
+/// the cameras, [`Geometry::truncated_fit`]) plus
 /// `pose_prior · N · τ² · (|δxy|² / σxy² + δyaw² / σyaw²)` for `N` matches (`δ` from `slam`). Without the
 /// prior, pairs whose matches are mostly wrong slide to a motion that fits them. Without matches the SLAM
 /// pose is kept. Every pass searches afresh: starting a later pass at the last one's pose was worse on
@@ -118,8 +122,8 @@ const LANES: usize = 8;
 /// matches, field by field, in `f32`: the grid's inner loop. `f32` is ample for ranking poses: the
 /// affine values are formed from terms computed in `f64`, and a distance is off by about 1e-5 px.
 pub(super) struct TermBlocks {
-    /// Per block, the nine terms of [`Geometry::residual_terms`], each lane by lane.
-    blocks: Vec<[[f32; LANES]; 9]>,
+    /// Per block, the twelve terms of [`Geometry::residual_terms`], each lane by lane.
+    blocks: Vec<[[f32; LANES]; 12]>,
     /// The baseline `K t` at the grid's centre and its steps, to find the position without one.
     baseline: [Vector3<f64>; 3],
 }
@@ -131,9 +135,9 @@ impl TermBlocks {
         let blocks = matches
             .chunks(LANES)
             .map(|chunk| {
-                // Padding lanes: no residual (d = 0) on a defined line (lx = 1).
-                let mut block = [[0.0f32; LANES]; 9];
-                block[3] = [1.0; LANES];
+                // Padding lanes: no residual (d = 0) on a defined line (lx = 1), in front (s = 1).
+                let mut block = [[0.0f32; LANES]; 12];
+                (block[3], block[9]) = ([1.0; LANES], [1.0; LANES]);
                 for (lane, &(x, y)) in chunk.iter().enumerate() {
                     for (field, v) in g.residual_terms(x, y, steps).into_iter().enumerate() {
                         block[field][lane] = v as f32;
@@ -145,7 +149,8 @@ impl TermBlocks {
         Self { blocks, baseline: [g.baseline(), steps.0, steps.1] }
     }
 
-    /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, summed in `f64` block by block; `None`
+    /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, a match behind the cameras costing `τ²`
+    /// ([`Geometry::truncated_fit`]), summed in `f64` block by block; `None`
     /// where the position has no baseline (the reference's own position), which has no epipolar lines. A
     /// match whose own line is undefined (a pixel at the epipole) counts as an outlier, `τ²`, where
     /// [`Geometry::epipolar_distance`] would measure it to the point at infinite depth.
@@ -162,10 +167,10 @@ impl TermBlocks {
                 let mut sum = [0.0f32; LANES];
                 for (lane, s) in sum.iter_mut().enumerate() {
                     let at = |f: usize| b[f][lane] + fi * b[f + 1][lane] + fj * b[f + 2][lane];
-                    let (d, lx, ly) = (at(0), at(3), at(6));
+                    let (d, lx, ly, sign) = (at(0), at(3), at(6), at(9));
                     // d² / n² against τ² without dividing the outliers (n² = 0 is an outlier too).
                     let (d2, n2) = (d * d, lx * lx + ly * ly);
-                    *s = if d2 < t2 * n2 { d2 / n2 } else { t2 };
+                    *s = if sign >= 0.0 && d2 < t2 * n2 { d2 / n2 } else { t2 };
                 }
                 f64::from(sum.iter().sum::<f32>())
             })

@@ -130,6 +130,32 @@ fn the_live_pose_is_corrected_on_the_matches_and_the_floor() {
     assert_eq!(refine_pose(&camera(), slam, REFERENCE, &[], 0.02), slam);
 }
 
+/// A baseline shorter than the SLAM error: the live frame 3 cm beside the reference, the SLAM pose 1.5 cm
+/// on the other side of it. The epipolar lines of the baseline and of its opposite are the same, and the
+/// SLAM pose lies on the opposite's side, where the lines fit with no correction at all; only the depths'
+/// sign tells the two apart, since the opposite puts every match behind the cameras. The corrected
+/// baseline points the true way (its length is the floor's to set), and a match behind the cameras costs
+/// the truncation whatever its line says.
+#[test]
+fn a_short_baseline_is_not_taken_for_its_opposite() {
+    let (sin, cos) = REFERENCE.yaw.sin_cos();
+    let live = PlanarPose { x: REFERENCE.x + 0.03 * sin, y: REFERENCE.y - 0.03 * cos, ..REFERENCE };
+    let truth = Geometry::new(&camera(), live, REFERENCE);
+    let matches: Vec<Match> = (0..40)
+        .flat_map(|i| (0..30).map(move |j| [8.0 + 16.0 * f64::from(i), 8.0 + 16.0 * f64::from(j)]))
+        .filter_map(|x| Some((x, truth.project(x, truth.floor_inverse_depth(x).max(1.0 / 2.0))?)))
+        .collect();
+    let slam = PlanarPose { x: REFERENCE.x - 0.015 * sin, y: REFERENCE.y + 0.015 * cos, ..REFERENCE };
+    let corrected = refine_pose(&camera(), slam, REFERENCE, &matches, 0.02);
+    let (want, got) =
+        ([live.x - REFERENCE.x, live.y - REFERENCE.y], [corrected.x - REFERENCE.x, corrected.y - REFERENCE.y]);
+    let cosine = (want[0] * got[0] + want[1] * got[1]) / (want[0].hypot(want[1]) * got[0].hypot(got[1]));
+    assert!(cosine > 0.95, "corrected {corrected:?}: baseline {got:?} against the true {want:?}");
+    let behind = Geometry::new(&camera(), slam, REFERENCE);
+    assert!(matches.iter().all(|&(x, y)| behind.epipolar_distance(x, y) < 1e-6), "the opposite has the same lines");
+    assert_eq!(behind.truncated_fit(&matches, 4.0), 4.0 * matches.len() as f64);
+}
+
 /// A live frame of the floor alone, seen with a baseline 1.5 times too short: the floor scale says so.
 #[test]
 fn the_floor_sets_the_baselines_length() {
