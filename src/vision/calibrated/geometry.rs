@@ -195,7 +195,7 @@ impl Geometry {
         if den < 1e-12 { 0.0 } else { depth_numerator(&a, &self.kt, y) / den }
     }
 
-    /// A number of the sign of the match `x → y`'s inverse depth ([`Geometry::inverse_depth`], whose
+    /// A number with the sign of the match `x → y`'s inverse depth ([`Geometry::inverse_depth`], whose
     /// denominator is never negative): negative behind the cameras.
     fn depth_sign(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
         depth_numerator(&(self.h_inf * homogeneous(x)), &self.kt, y)

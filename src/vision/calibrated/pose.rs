@@ -59,11 +59,10 @@ const STAGES: [Stage; 3] = [
 
 /// The live pose, corrected from `slam` so that `matches` lie on their epipolar lines: grid searches of
 /// (δx, δy, δyaw), each finer and around the last one's best, of `Σ min(d², τ²)` (`τ²` for a match behind
-/// the cameras, [`Geometry::truncated_fit`]) plus
-/// `pose_prior · N · τ² · (|δxy|² / σxy² + δyaw² / σyaw²)` for `N` matches (`δ` from `slam`). Without the
-/// prior, pairs whose matches are mostly wrong slide to a motion that fits them. Without matches the SLAM
-/// pose is kept. Every pass searches afresh: starting a later pass at the last one's pose was worse on
-/// two of three sites (`docs/results.md`).
+/// the cameras, [`Geometry::truncated_fit`]) plus `pose_prior · N · τ² · (|δxy|² / σxy² + δyaw² /
+/// σyaw²)` for `N` matches (`δ` from `slam`). Without the prior, pairs whose matches are mostly wrong
+/// slide to a motion that fits them. Without matches the SLAM pose is kept. Every pass searches afresh:
+/// starting a later pass at the last one's pose was worse on two of three sites (`docs/results.md`).
 pub fn refine_pose(
     camera: &Camera,
     slam: PlanarPose,
@@ -150,10 +149,10 @@ impl TermBlocks {
     }
 
     /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, a match behind the cameras costing `τ²`
-    /// ([`Geometry::truncated_fit`]), summed in `f64` block by block; `None`
-    /// where the position has no baseline (the reference's own position), which has no epipolar lines. A
-    /// match whose own line is undefined (a pixel at the epipole) counts as an outlier, `τ²`, where
-    /// [`Geometry::epipolar_distance`] would measure it to the point at infinite depth.
+    /// ([`Geometry::truncated_fit`]), summed in `f64` block by block; `None` where the position has no
+    /// baseline (the reference's own position), which has no epipolar lines. A match whose own line is
+    /// undefined (a pixel at the epipole) counts as an outlier, `τ²`, where [`Geometry::epipolar_distance`]
+    /// would measure it to the point at infinite depth.
     pub(super) fn truncated_fit(&self, i: f64, j: f64, tau2: f64) -> Option<f64> {
         let [kt, sx, sy] = &self.baseline;
         if (kt + sx * i + sy * j).norm_squared() < MIN_BASELINE2 {
