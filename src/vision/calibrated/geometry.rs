@@ -145,9 +145,9 @@ impl Geometry {
         self.project(x, 0.0).map_or(f64::INFINITY, |p| (p[0] - y[0]).hypot(p[1] - y[1]))
     }
 
-    /// `Σ min(d², τ²)` of the matches' epipolar distances `d`, a match behind the cameras (negative
+    /// `Σ min(d², τ²)` of the matches' epipolar distances `d`, a match behind the live camera (negative
     /// inverse depth) costing `τ²`: the pose search's cost of a pose. The lines alone cannot tell the
-    /// baseline from its opposite, which puts every match behind the cameras.
+    /// baseline from its opposite, which puts every match behind the live camera.
     pub fn truncated_fit(&self, matches: &[Match], tau2: f64) -> f64 {
         let cost = |&(x, y): &Match| match self.depth_sign(x, y) < 0.0 {
             true => tau2,
@@ -161,8 +161,8 @@ impl Geometry {
     /// `K t × K R K⁻¹ x̃` and the numerator of [`Geometry::inverse_depth`] are then affine too, so a pose
     /// search evaluates a whole grid of positions from these twelve numbers. They are `d`, `lx`, `ly` and
     /// `s`, each as its value here and its steps along x and y; at `(i, j)` the squared distance is
-    /// `d² / (lx² + ly²)` of the affine values `v₀ + i·v_x + j·v_y`, and the match lies behind the cameras
-    /// where `s < 0`. `steps` are [`Geometry::baseline_steps`].
+    /// `d² / (lx² + ly²)` of the affine values `v₀ + i·v_x + j·v_y`, and the match lies behind the live
+    /// camera where `s < 0`. `steps` are [`Geometry::baseline_steps`].
     pub fn residual_terms(&self, x: [f64; 2], y: [f64; 2], steps: &(Vector3<f64>, Vector3<f64>)) -> [f64; 12] {
         let a = self.h_inf * homogeneous(x);
         let baselines = [self.kt, steps.0, steps.1];
@@ -196,7 +196,7 @@ impl Geometry {
     }
 
     /// A number with the sign of the match `x → y`'s inverse depth ([`Geometry::inverse_depth`], whose
-    /// denominator is never negative): negative behind the cameras.
+    /// denominator is never negative): negative behind the live camera.
     fn depth_sign(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
         depth_numerator(&(self.h_inf * homogeneous(x)), &self.kt, y)
     }

@@ -4,12 +4,12 @@
 //! 0.5° per pose), which at a metre's depth is several pixels; the matches see the error, since with the
 //! right pose they lie on their epipolar lines. The lines alone cannot tell a baseline from its opposite,
 //! and a baseline of a few centimetres lies within the SLAM error of its opposite (the sim-test store's
-//! second run, `docs/results.md`, twenty-sixth session), so a match that a pose puts behind the cameras
-//! counts as wrong. The cost is truncated (a wrong match costs `τ²`) and searched on grids rather than
-//! descended, because it has many local minima where DIS is wrong on a repeated texture. A grid holds
-//! some 14 000 poses, so its cost is evaluated from each match's residual as an affine function of the
-//! position ([`Geometry::residual_terms`]), eight matches at a time in `f32`, rather than from a geometry
-//! per pose.
+//! second run, `docs/results.md`, twenty-sixth session), so a match that a pose puts behind the live
+//! camera (negative inverse depth) counts as wrong. The cost is truncated (a wrong match costs at most
+//! `τ²`) and searched on grids rather than descended, because it has many local minima where DIS is wrong
+//! on a repeated texture. A grid holds some 14 000 poses, so its cost is evaluated from each match's
+//! residual as an affine function of the position ([`Geometry::residual_terms`]), eight matches at a time
+//! in `f32`, rather than from a geometry per pose.
 
 use rayon::prelude::*;
 
@@ -59,7 +59,7 @@ const STAGES: [Stage; 3] = [
 
 /// The live pose, corrected from `slam` so that `matches` lie on their epipolar lines: grid searches of
 /// (δx, δy, δyaw), each finer and around the last one's best, of `Σ min(d², τ²)` (`τ²` for a match behind
-/// the cameras, [`Geometry::truncated_fit`]) plus `pose_prior · N · τ² · (|δxy|² / σxy² + δyaw² /
+/// the live camera, [`Geometry::truncated_fit`]) plus `pose_prior · N · τ² · (|δxy|² / σxy² + δyaw² /
 /// σyaw²)` for `N` matches (`δ` from `slam`). Without the prior, pairs whose matches are mostly wrong
 /// slide to a motion that fits them. Without matches the SLAM pose is kept. Every pass searches afresh:
 /// starting a later pass at the last one's pose was worse on two of three sites (`docs/results.md`).
@@ -148,8 +148,8 @@ impl TermBlocks {
         Self { blocks, baseline: [g.baseline(), steps.0, steps.1] }
     }
 
-    /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, a match behind the cameras costing `τ²`
-    /// ([`Geometry::truncated_fit`]), summed in `f64` block by block; `None` where the position has no
+    /// `Σ min(d², τ²)` over the matches at grid position `(i, j)`, a match behind the live camera costing
+    /// `τ²` ([`Geometry::truncated_fit`]), summed in `f64` block by block; `None` where the position has no
     /// baseline (the reference's own position), which has no epipolar lines. A match whose own line is
     /// undefined (a pixel at the epipole) counts as an outlier, `τ²`, where [`Geometry::epipolar_distance`]
     /// would measure it to the point at infinite depth.

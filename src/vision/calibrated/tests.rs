@@ -133,9 +133,9 @@ fn the_live_pose_is_corrected_on_the_matches_and_the_floor() {
 /// A baseline shorter than the SLAM error: the live frame 3 cm beside the reference, the SLAM pose 1.5 cm
 /// on the other side of it. The epipolar lines of the baseline and of its opposite are the same, and the
 /// SLAM pose lies on the opposite's side, where the lines fit with no correction at all; only the depths'
-/// sign tells the two apart, since the opposite puts every match behind the cameras. The corrected
-/// baseline points the true way (its length is the floor's to set), and a match behind the cameras costs
-/// the truncation whatever its line says.
+/// sign tells the two apart, since the opposite puts every match behind the live camera. The corrected
+/// baseline points the true way (its length is the floor's to set), and a match behind the live camera
+/// costs the truncation whatever its line says.
 #[test]
 fn a_short_baseline_is_not_taken_for_its_opposite() {
     let (sin, cos) = REFERENCE.yaw.sin_cos();
