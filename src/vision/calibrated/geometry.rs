@@ -149,9 +149,8 @@ impl Geometry {
     /// inverse depth) costing `τ²`: the pose search's cost of a pose. The lines alone cannot tell the
     /// baseline from its opposite, which puts every match behind the live camera.
     pub fn truncated_fit(&self, matches: &[Match], tau2: f64) -> f64 {
-        let cost = |&(x, y): &Match| match self.depth_sign(x, y) < 0.0 {
-            true => tau2,
-            false => self.epipolar_distance(x, y).powi(2).min(tau2),
+        let cost = |&(x, y): &Match| {
+            if self.inverse_depth_numerator(x, y) < 0.0 { tau2 } else { self.epipolar_distance(x, y).powi(2).min(tau2) }
         };
         matches.iter().map(cost).sum()
     }
@@ -190,14 +189,13 @@ impl Geometry {
     /// The inverse depth that best explains the match `x → y` (least squares on the two projection
     /// equations, cross-multiplied).
     pub fn inverse_depth(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
-        let a = self.h_inf * homogeneous(x);
         let den: f64 = (0..2).map(|i| (self.kt[i] - y[i] * self.kt[2]).powi(2)).sum();
-        if den < 1e-12 { 0.0 } else { depth_numerator(&a, &self.kt, y) / den }
+        if den < 1e-12 { 0.0 } else { self.inverse_depth_numerator(x, y) / den }
     }
 
-    /// A number with the sign of the match `x → y`'s inverse depth ([`Geometry::inverse_depth`], whose
-    /// denominator is never negative): negative behind the live camera.
-    fn depth_sign(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
+    /// The numerator of the match `x → y`'s inverse depth, which [`Geometry::inverse_depth`] divides by a
+    /// sum of squares: negative behind the live camera.
+    fn inverse_depth_numerator(&self, x: [f64; 2], y: [f64; 2]) -> f64 {
         depth_numerator(&(self.h_inf * homogeneous(x)), &self.kt, y)
     }
 
