@@ -63,6 +63,10 @@ pub enum Error {
     /// No reference of the site can be paired with the live pose.
     #[error("no reference can be paired with the pose: {0}")]
     NoReference(String),
+    /// The request insists on the site's camera (`options.camera: true`) and the site or the server
+    /// cannot use one: the request is well formed, the state it needs is missing.
+    #[error("options.camera: {0}")]
+    NoCamera(String),
     /// A dependency (database, models) is not available now.
     #[error("service unavailable: {0}")]
     Unavailable(String),
@@ -113,6 +117,7 @@ impl Error {
             Self::AlreadyExists(_) => "already_exists",
             Self::TooManyItems { .. } => "too_many_items",
             Self::NoReference(_) => "no_reference",
+            Self::NoCamera(_) => "no_camera",
             Self::Unavailable(_) => "unavailable",
             Self::Overloaded { .. } => "overloaded",
             Self::TooManyWatches { .. } => "too_many_watches",
@@ -133,7 +138,7 @@ impl Error {
             Self::NotFound(_) => S::NOT_FOUND,
             Self::MethodNotAllowed(_) => S::METHOD_NOT_ALLOWED,
             Self::AlreadyExists(_) => S::CONFLICT,
-            Self::NoReference(_) => S::UNPROCESSABLE_ENTITY,
+            Self::NoReference(_) | Self::NoCamera(_) => S::UNPROCESSABLE_ENTITY,
             Self::Unavailable(_) | Self::Overloaded { .. } | Self::TooManyWatches { .. } => S::SERVICE_UNAVAILABLE,
             Self::Internal(_) => S::INTERNAL_SERVER_ERROR,
         }
@@ -156,7 +161,7 @@ impl Error {
             Self::NotFound(_) => C::NotFound,
             Self::MethodNotAllowed(_) => C::Unimplemented,
             Self::AlreadyExists(_) => C::AlreadyExists,
-            Self::NoReference(_) => C::FailedPrecondition,
+            Self::NoReference(_) | Self::NoCamera(_) => C::FailedPrecondition,
             Self::Unavailable(_) => C::Unavailable,
             Self::Internal(_) => C::Internal,
         }

@@ -594,6 +594,16 @@ async fn a_configured_aligner_takes_over_stage_one() {
     assert!(p.pixels().zip(q.pixels()).all(|(a, b)| a[0] <= b[0].saturating_add(1)));
     assert!(p.pixels().zip(q.pixels()).any(|(a, b)| a[0] + 1 < b[0]), "the aligner's uncertainty lowered nothing");
     assert!(stage_names(&with).iter().any(|s| s == "alignment"));
+    // Insisting on the camera is refused as a state the server lacks: its stage 1 takes no camera.
+    let (status, body) = detect(&server, live, json!({"camera": true})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("no_camera")), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("options.camera: this server's stage 1"), "{body}");
+    let mut grpc = ChangeDetectionClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let options = pb::DetectOptions { camera: Some(true), ..Default::default() };
+    let request = pb::DetectRequest { options: Some(options), ..grpc_request(live, file(&live.rgb)) };
+    let refused = grpc.detect(request).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+    assert!(refused.message().contains("learned aligner"), "{}", refused.message());
     let sha = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(std::fs::read(ALIGNER_FIXTURE).unwrap()));
     assert!(
         with["models"].as_array().unwrap().contains(&json!({"kind": "aligner", "sha256": sha})),
@@ -926,8 +936,9 @@ async fn a_site_with_a_camera_refines_stage_one_with_the_geometry() {
 
     server.create_site("no-camera").await;
     register_references_in(&server, "no-camera").await;
+    // The options are fine there; the site lacks the camera they need.
     let (status, body) = detect_in(&server, "no-camera", &live[0].1, json!({"camera": true})).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
+    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("no_camera")), "{body}");
     let message = body["error"]["message"].as_str().unwrap();
     assert!(message.contains("options.camera: site no-camera has no camera"), "{body}");
     server.stop().await;

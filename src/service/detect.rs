@@ -133,7 +133,8 @@ fn validate(options: &DetectOptions) -> Result<Option<Polarity>> {
 impl Service {
     /// The site's camera where stage 1 is to use it: not switched off, the site has one, the warp is on and
     /// DIS aligns (a learned aligner replaces stage 1 whole). `options.camera: true` where it cannot be
-    /// used is refused, so that a client never believes it was.
+    /// used is refused, so that a client never believes it was: `invalid_argument` where the options
+    /// themselves rule it out, `no_camera` where the site or the server lacks what it needs.
     async fn camera_for(
         &self,
         site: &SiteId,
@@ -152,12 +153,14 @@ impl Service {
                 Ok(None)
             };
         }
+        // Past the options' own consistency, what is missing is the state a camera needs.
+        let missing = |why: String| Err(Error::NoCamera(why));
         if learned_aligner {
             let why = "this server's stage 1 is its learned aligner (inference.aligner_model), which takes no camera";
-            return if insisted { refuse(why.into()) } else { Ok(None) };
+            return if insisted { missing(why.into()) } else { Ok(None) };
         }
         match self.inner.storage.db.site_camera(site).await? {
-            None if insisted => refuse(format!("site {site} has no camera; create the site with one to use it")),
+            None if insisted => missing(format!("site {site} has no camera; create the site with one to use it")),
             camera => Ok(camera),
         }
     }
