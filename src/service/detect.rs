@@ -141,26 +141,27 @@ impl Service {
         options: &DetectOptions,
         learned_aligner: bool,
     ) -> Result<Option<Camera>> {
-        let insisted = options.camera == Some(true);
-        let refuse = |why: String| Err(Invalid::new("options.camera", why).into());
+        // Where the camera cannot be used: no camera, or the refusal (made only then) where it was insisted on.
+        let unusable = |refusal: &dyn Fn() -> Error| match options.camera {
+            Some(true) => Err(refusal()),
+            _ => Ok(None),
+        };
         if options.camera == Some(false) {
             return Ok(None);
         }
         if options.warp == Some(false) {
-            return if insisted {
-                refuse("needs stage 1, which options.warp false switches off".into())
-            } else {
-                Ok(None)
-            };
+            let why = "needs stage 1, which options.warp false switches off";
+            return unusable(&|| Invalid::new("options.camera", why).into());
         }
         // Past the options' own consistency, what is missing is the state a camera needs.
-        let missing = |why: String| Err(Error::NoCamera(why));
         if learned_aligner {
             let why = "this server's stage 1 is its learned aligner (inference.aligner_model), which takes no camera";
-            return if insisted { missing(why.into()) } else { Ok(None) };
+            return unusable(&|| Error::NoCamera(why.into()));
         }
         match self.inner.storage.db.site_camera(site).await? {
-            None if insisted => missing(format!("site {site} has no camera; create the site with one to use it")),
+            None => {
+                unusable(&|| Error::NoCamera(format!("site {site} has no camera; create the site with one to use it")))
+            }
             camera => Ok(camera),
         }
     }
