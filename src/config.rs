@@ -56,7 +56,8 @@ pub struct ServerConfig {
     pub cpu_workers: usize,
     /// Longest a request waits for a CPU worker before it is refused as overloaded, milliseconds.
     pub admission_wait_ms: u64,
-    /// The `Retry-After` given with an overload refusal, seconds.
+    /// The `Retry-After` of the refusals that a later retry can pass (overload, every watch open, a paired
+    /// reference deleted meanwhile), seconds.
     pub retry_after_s: u64,
 }
 

@@ -70,6 +70,17 @@ pub enum Error {
     /// A dependency (database, models) is not available now.
     #[error("service unavailable: {0}")]
     Unavailable(String),
+    /// The site's map changed between the request's two reads of it (the pose index and SQL): a reference it
+    /// paired with was deleted in between, here or on another replica. The index has the deletion within a
+    /// notification's delay, so a retry pairs with what is left; the code stays `unavailable`, which clients
+    /// already retry, and the retry hint says when.
+    #[error("{message}; retry in {retry_after_s} s")]
+    MapChanged {
+        /// What changed.
+        message: String,
+        /// When to retry, seconds.
+        retry_after_s: u64,
+    },
     /// Every CPU worker stayed busy for as long as a request may wait to start.
     #[error("overloaded: all {workers} CPU workers stayed busy for {waited_ms} ms; retry in {retry_after_s} s")]
     Overloaded {
@@ -118,7 +129,7 @@ impl Error {
             Self::TooManyItems { .. } => "too_many_items",
             Self::NoReference(_) => "no_reference",
             Self::NoCamera(_) => "no_camera",
-            Self::Unavailable(_) => "unavailable",
+            Self::Unavailable(_) | Self::MapChanged { .. } => "unavailable",
             Self::Overloaded { .. } => "overloaded",
             Self::TooManyWatches { .. } => "too_many_watches",
             Self::Internal(_) => "internal",
@@ -139,7 +150,9 @@ impl Error {
             Self::MethodNotAllowed(_) => S::METHOD_NOT_ALLOWED,
             Self::AlreadyExists(_) => S::CONFLICT,
             Self::NoReference(_) | Self::NoCamera(_) => S::UNPROCESSABLE_ENTITY,
-            Self::Unavailable(_) | Self::Overloaded { .. } | Self::TooManyWatches { .. } => S::SERVICE_UNAVAILABLE,
+            Self::Unavailable(_) | Self::MapChanged { .. } | Self::Overloaded { .. } | Self::TooManyWatches { .. } => {
+                S::SERVICE_UNAVAILABLE
+            }
             Self::Internal(_) => S::INTERNAL_SERVER_ERROR,
         }
     }
@@ -162,7 +175,7 @@ impl Error {
             Self::MethodNotAllowed(_) => C::Unimplemented,
             Self::AlreadyExists(_) => C::AlreadyExists,
             Self::NoReference(_) | Self::NoCamera(_) => C::FailedPrecondition,
-            Self::Unavailable(_) => C::Unavailable,
+            Self::Unavailable(_) | Self::MapChanged { .. } => C::Unavailable,
             Self::Internal(_) => C::Internal,
         }
     }
@@ -170,7 +183,9 @@ impl Error {
     /// Seconds after which the client should retry, for the cases that have one.
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
-            Self::Overloaded { retry_after_s, .. } | Self::TooManyWatches { retry_after_s, .. } => Some(*retry_after_s),
+            Self::Overloaded { retry_after_s, .. }
+            | Self::TooManyWatches { retry_after_s, .. }
+            | Self::MapChanged { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
     }
@@ -217,6 +232,22 @@ mod tests {
         assert_eq!(status.code(), tonic::Code::ResourceExhausted);
         assert_eq!(status.metadata().get("retry-after").expect("retry-after metadata"), "3");
         assert_eq!(status.message(), "overloaded: all 2 CPU workers stayed busy for 10 ms; retry in 3 s");
+    }
+
+    #[test]
+    fn a_map_changed_under_a_request_is_unavailable_with_a_retry_hint() {
+        let changed = || Error::MapChanged {
+            message: "reference r1 was deleted while it was being paired".into(),
+            retry_after_s: 1,
+        };
+        let response = axum::response::IntoResponse::into_response(changed());
+        assert_eq!(response.status(), http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(response.headers()[http::header::RETRY_AFTER], "1");
+        assert_eq!(changed().code(), "unavailable");
+        let status = tonic::Status::from(changed());
+        assert_eq!(status.code(), tonic::Code::Unavailable);
+        assert_eq!(status.metadata().get("retry-after").expect("retry-after metadata"), "1");
+        assert_eq!(status.message(), "reference r1 was deleted while it was being paired; retry in 1 s");
     }
 
     #[test]

@@ -94,9 +94,11 @@ impl Service {
         let sequence: Vec<PairedReference> = rows.into_iter().map(|r| PairedReference::new(r, &live)).collect();
         // The index had it and SQL no longer does: its run was deleted (here or on another replica) between
         // the two reads. A retry pairs with what is left.
-        let matched = sequence.iter().find(|r| r.reference.id == pairing.matched).cloned().ok_or_else(|| {
-            Error::Unavailable(format!("reference {} was deleted while it was being paired; retry", pairing.matched))
-        })?;
+        let matched =
+            sequence.iter().find(|r| r.reference.id == pairing.matched).cloned().ok_or_else(|| Error::MapChanged {
+                message: format!("reference {} was deleted while it was being paired", pairing.matched),
+                retry_after_s: self.inner.cpu.retry_after_s(),
+            })?;
         Ok(PairingOutcome { matched, rule: pairing.rule, sequence })
     }
 }
