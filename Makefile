@@ -166,8 +166,11 @@ train_domain = cd training && $(VPY) -m changedet_training.train_detector --warp
 	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) \
 	--run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
 
+# The default detector's attention polarity; `DETECTOR_POLARITY=disagreement` trains (and exports) the
+# twenty-ninth session's variant (docs/results.md).
+DETECTOR_POLARITY ?= unexplained
 train-detector: $(VPY) $(call domain_pre,flooring) ## The default detector: five flooring sites, attention `unexplained`
-	$(call train_domain,flooring,unexplained)
+	$(call train_domain,flooring,$(DETECTOR_POLARITY))
 
 train-detector-baseline: $(VPY) $(call domain_pre,flooring) ## The baseline: same data, seed and steps, attention = ones
 	$(call train_domain,flooring,none)
@@ -215,6 +218,7 @@ quantize-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json
 	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
 
 export-detector: $(VPY) ## models/change_detector.onnx from `make train-detector` (threshold from its validation)
-	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity unexplained \
-	  --checkpoint $(CKPT)/det-flooring-unexplained/last.pt --metrics $(CKPT)/det-flooring-unexplained/metrics.json \
+	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity $(DETECTOR_POLARITY) \
+	  --checkpoint $(CKPT)/det-flooring-$(DETECTOR_POLARITY)/last.pt \
+	  --metrics $(CKPT)/det-flooring-$(DETECTOR_POLARITY)/metrics.json \
 	  --out ../models/change_detector.onnx

@@ -140,8 +140,9 @@ pub fn prepare<G: Borrow<DescriptorGrid> + Sync>(
     // Taken by value: frames already at the working size (a robot's 640×480) are used without a copy.
     let (live, reference) = (into_size(live, w, h), into_size(reference, w, h));
     let live_grid = timings.time("descriptors", || descriptor.describe(&live))?;
-    let params = settings.attention;
     let attending = settings.stages.attention && settings.polarity != Polarity::None;
+    let params =
+        AttentionParams { agreement: attending && settings.polarity == Polarity::Disagreement, ..settings.attention };
     let (matches, prior) = timings.time("attention", || {
         if attending {
             let found = match_sequence(&live_grid, sequence, settings.matched, &params);

@@ -13,8 +13,9 @@
 //! - `seen.png`: where the warped reference has content (255) and where its
 //!   correspondence leaves the reference (0); the service claims no change
 //!   there, so offline scoring must not either,
-//! - `attention_inliers.png`, `attention_unexplained.png`: the attention grid
-//!   in both polarities (8-bit, 255 = attend, grid size),
+//! - `attention_inliers.png`, `attention_unexplained.png`,
+//!   `attention_disagreement.png`: the attention grid in each polarity (8-bit,
+//!   255 = attend, grid size),
 //!
 //! and `<out>/preprocess.json` lists the frames with their pairing. With
 //! `--camera`, stage 1 is refined with the data set's camera, as the service
@@ -42,7 +43,7 @@ use crate::vision::attention::Polarity;
 use crate::vision::{DescriptorGrid, Mask, RgbImage};
 
 /// Format of `preprocess.json`.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 
 /// Arguments of `changedet preprocess`.
 #[derive(Debug, Clone, clap::Args)]
@@ -85,6 +86,7 @@ struct FrameRecord {
     seen: String,
     attention_inliers: String,
     attention_unexplained: String,
+    attention_disagreement: String,
 }
 
 #[derive(Debug, Serialize)]
@@ -177,7 +179,8 @@ fn write_outputs(dir: &Path, prepared: &Prepared) -> Result<()> {
     write_gray(&dir.join("uncertainty.png"), w, h, uncertainty.to_unit8())?;
     write_mask(&dir.join("seen.png"), prepared.seen.as_ref().context("preprocess warps the reference")?)?;
     write_mask(&dir.join("attention_inliers.png"), &prepared.attention_with(Polarity::Inliers))?;
-    write_mask(&dir.join("attention_unexplained.png"), &prepared.attention_with(Polarity::Unexplained))
+    write_mask(&dir.join("attention_unexplained.png"), &prepared.attention_with(Polarity::Unexplained))?;
+    write_mask(&dir.join("attention_disagreement.png"), &prepared.attention_with(Polarity::Disagreement))
 }
 
 /// Runs the subcommand.
@@ -205,7 +208,8 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
     };
     let settings = Settings {
         stages: StageSwitches { warp: true, attention: true, uncertainty: true },
-        polarity: Polarity::Inliers,
+        // The one polarity whose matching serves all three masks (it computes the agreement too).
+        polarity: Polarity::Disagreement,
         threshold: 0.5,
         min_region_area: 1,
         matched: 0,
@@ -272,6 +276,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
                 seen: format!("{rel}/seen.png"),
                 attention_inliers: format!("{rel}/attention_inliers.png"),
                 attention_unexplained: format!("{rel}/attention_unexplained.png"),
+                attention_disagreement: format!("{rel}/attention_disagreement.png"),
             });
             if (n + 1) % 20 == 0 || n + 1 == live_frames.len() {
                 eprintln!(

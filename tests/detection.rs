@@ -246,6 +246,14 @@ async fn the_same_request_gives_the_same_answer_and_switches_change_what_they_sh
     assert_eq!(inliers["sequence"].as_array().unwrap().len(), 1);
     assert!(cells(&inliers).iter().zip(cells(&unexplained)).all(|(x, y)| x + y == 1));
     assert!(cells(&inliers).contains(&1), "the matched reference verifies no live patch");
+    // Disagreement compares descriptors where the matched reference's homography puts each patch. Most
+    // of this frame's patches are held there, mutual nearest neighbours or not, so it attends to fewer
+    // than `unexplained` (as on the simulator's sites, docs/results.md).
+    let (_, disagreement) = detect(&server, frame, with(json!({"polarity": "disagreement"}))).await;
+    assert_eq!(disagreement["polarity"], "disagreement");
+    let attended = |b: &Value| cells(b).iter().sum::<u64>();
+    assert_eq!(cells(&disagreement).len(), cells(&unexplained).len());
+    assert!(attended(&disagreement) < attended(&unexplained), "{} {}", attended(&disagreement), attended(&unexplained));
 
     let (_, no_attention) = detect(&server, frame, with(json!({"attention": false}))).await;
     assert!(cells(&no_attention).iter().all(|&c| c == 1));
@@ -325,7 +333,7 @@ async fn metrics_count_detections_by_outcome_and_time_their_stages() {
 }
 
 /// How both protocols refuse an unknown polarity (as the other options' values: `invalid_argument`).
-const POLARITY_REFUSAL: &str = "options.polarity: must be inliers, unexplained or none";
+const POLARITY_REFUSAL: &str = "options.polarity: must be inliers, unexplained, disagreement or none";
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_detection_requests_are_refused_with_the_reason() {

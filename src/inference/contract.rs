@@ -291,7 +291,7 @@ pub fn check_detector(session: &Session) -> Result<DetectorContract, Vec<String>
     let polarity = c.text("changedet.polarity").and_then(|p| {
         let parsed = Polarity::from_name(&p);
         if parsed.is_none() {
-            c.problems.push(format!("changedet.polarity = {p:?} is not inliers, unexplained or none"));
+            c.problems.push(format!("changedet.polarity = {p:?} is not {}", Polarity::names()));
         }
         parsed
     });

@@ -40,7 +40,7 @@ pub struct DetectOptions {
     /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
     /// chosen on its validation data; on when the model does not say).
     pub uncertainty: Option<bool>,
-    /// Attention polarity, `inliers`, `unexplained` or `none`; default: the one the model was trained with.
+    /// Attention polarity, `inliers`, `unexplained`, `disagreement` or `none`; default: the one the model was trained with.
     /// A name, checked with the other options (an unknown one is `invalid_argument` on both protocols).
     #[schema(value_type = Option<Polarity>, example = "unexplained")]
     pub polarity: Option<String>,
@@ -124,7 +124,7 @@ fn validate(options: &DetectOptions) -> Result<Option<Polarity>> {
         .as_deref()
         .map(|p| {
             Polarity::from_name(p).ok_or_else(|| {
-                Invalid::new("options.polarity", format!("must be inliers, unexplained or none, got {p:?}")).into()
+                Invalid::new("options.polarity", format!("must be {}, got {p:?}", Polarity::names())).into()
             })
         })
         .transpose()

@@ -10,6 +10,17 @@
 //! [`Polarity::Unexplained`] the prose (attend where no reference explains the
 //! live patch).
 //!
+//! [`Polarity::Disagreement`] keeps the matching and RANSAC but binarises
+//! differently: a live patch is explained when, at the position each verified
+//! homography predicts, the reference holds a similar descriptor, in the median
+//! over the sequence. Being a mutual nearest neighbour is a relative test that
+//! a repeated texture defeats (every checker cell is as near as the next, so
+//! few are mutual) and that a small change passes (its cell still resembles its
+//! old self more than any other cell). Compared where the geometry says it
+//! should be, on the four test sites the mask holds 59–97 % of the changed
+//! pixels, against 37–94 % for [`Polarity::Unexplained`], and flags less of the
+//! frame on three of them (docs/results.md, twenty-ninth session).
+//!
 //! The matched reference (the one stage 1 aligns) is matched against every live
 //! cell ([`super::mnn`]). The others are walked outwards from it, one chain each
 //! way along the run: a reference's homography says where each live cell should
@@ -43,6 +54,10 @@ pub enum Polarity {
     Inliers,
     /// Product of their complements: patches that no reference explains.
     Unexplained,
+    /// Patches whose descriptor the sequence does not hold where its homographies put them: the median
+    /// over the references with a homography of [`ReferenceMatch::agreement`] is below
+    /// [`AGREEMENT_THRESHOLD`] (or no reference predicts the patch's position).
+    Disagreement,
     /// No attention: all ones (a model trained without attention).
     None,
 }
@@ -53,13 +68,23 @@ impl Polarity {
         match self {
             Self::Inliers => "inliers",
             Self::Unexplained => "unexplained",
+            Self::Disagreement => "disagreement",
             Self::None => "none",
         }
     }
 
     /// Parses [`Polarity::as_str`].
     pub fn from_name(name: &str) -> Option<Self> {
-        [Self::Inliers, Self::Unexplained, Self::None].into_iter().find(|p| p.as_str() == name)
+        Self::ALL.into_iter().find(|p| p.as_str() == name)
+    }
+
+    /// Every polarity, in the order messages list them.
+    pub const ALL: [Self; 4] = [Self::Inliers, Self::Unexplained, Self::Disagreement, Self::None];
+
+    /// The names, for messages: "inliers, unexplained, disagreement or none".
+    pub fn names() -> String {
+        let names = Self::ALL.map(Self::as_str);
+        format!("{} or {}", names[..names.len() - 1].join(", "), names[names.len() - 1])
     }
 }
 
@@ -79,6 +104,12 @@ pub const SEARCH_RADIUS_CELLS: usize = 4;
 /// Default of [`AttentionParams::window_ransac_samples`], chosen on the validation site (docs/results.md).
 pub const WINDOW_RANSAC_SAMPLES: usize = 300;
 
+/// [`Polarity::Disagreement`]'s bound on the median agreement. Chosen on the flooring validation site
+/// as the smallest of 0.50, 0.55, …, 0.70 whose mask holds at least 98 % of the changed pixels (98.4 %,
+/// flagging 25 % of the frame; docs/results.md). A model is trained on masks of one bound, so it is a
+/// property of the polarity, not a setting.
+pub const AGREEMENT_THRESHOLD: f32 = 0.65;
+
 /// Settings of stage 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttentionParams {
@@ -96,6 +127,10 @@ pub struct AttentionParams {
     /// about 0.4; the adaptive count stops earlier otherwise), a far reference of the sequence, whose 1000
     /// samples were most of stage 2's RANSAC time and changed no validation result (docs/results.md).
     pub window_ransac_samples: usize,
+    /// Whether to compute [`ReferenceMatch::agreement`], which only [`Polarity::Disagreement`] combines
+    /// (the pipeline sets it from the polarity): over 21 references it adds 5–8 ms to stage 2 in the
+    /// service (benches/README.md). Off, the vector is empty.
+    pub agreement: bool,
 }
 
 impl Default for AttentionParams {
@@ -107,6 +142,7 @@ impl Default for AttentionParams {
             ransac,
             search_radius_cells: Some(SEARCH_RADIUS_CELLS),
             window_ransac_samples: WINDOW_RANSAC_SAMPLES,
+            agreement: false,
         }
     }
 }
@@ -120,6 +156,11 @@ pub struct ReferenceMatch {
     pub inliers: Vec<bool>,
     /// The homography live → reference pixels, when verification is by homography and succeeded.
     pub homography: Option<Homography>,
+    /// Per live cell, the largest dot product of its descriptor with the reference's in the 3 × 3 cells
+    /// around where `homography` puts its centre (a cell centre is only known to about a cell); `None`
+    /// without a homography or where the block lies outside the reference grid. Empty unless
+    /// [`AttentionParams::agreement`] asked for it.
+    pub agreement: Vec<Option<f32>>,
 }
 
 impl ReferenceMatch {
@@ -164,14 +205,74 @@ fn verify(
             None
         }
     };
-    ReferenceMatch { matches, inliers, homography }
+    let agreement = match (&homography, params.agreement) {
+        (_, false) => Vec::new(),
+        (Some(h), true) => (0..live.len()).map(|cell| agreement_at(live, reference, cell, h)).collect(),
+        (None, true) => vec![None; live.len()],
+    };
+    ReferenceMatch { matches, inliers, homography, agreement }
 }
 
-/// The attention mask over the live grid (`rows × cols`, true = attend) from the per-reference matches.
+/// [`ReferenceMatch::agreement`] of one live cell.
+fn agreement_at(
+    live: &DescriptorGrid,
+    reference: &DescriptorGrid,
+    cell: usize,
+    homography: &Homography,
+) -> Option<f32> {
+    let [col, row] = reference.grid_position(homography.apply(live.centre(cell))?).map(|v| v.round() as i64);
+    let (rows, cols) = (reference.rows() as i64, reference.cols() as i64);
+    let descriptor = live.cell(cell);
+    (row - 1..=row + 1)
+        .filter(|r| (0..rows).contains(r))
+        .flat_map(|r| (col - 1..=col + 1).filter(|c| (0..cols).contains(c)).map(move |c| (r * cols + c) as usize))
+        .map(|other| dot(descriptor, reference.cell(other)))
+        .reduce(f32::max)
+}
+
+/// Dot product in eight independent sums, so that it vectorises.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut sums = [0.0f32; 8];
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a8.remainder().iter().zip(b8.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in a8.zip(b8) {
+        for ((sum, x), y) in sums.iter_mut().zip(x).zip(y) {
+            *sum += x * y;
+        }
+    }
+    sums.iter().sum::<f32>() + tail
+}
+
+/// The median of the values present (the mean of the middle two for an even count); `None` when none is.
+fn median(values: impl Iterator<Item = Option<f32>>) -> Option<f32> {
+    let mut present: Vec<f32> = values.flatten().collect();
+    present.sort_by(f32::total_cmp);
+    let mid = present.len() / 2;
+    match present.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(present[mid]),
+        _ => Some((present[mid - 1] + present[mid]) / 2.0),
+    }
+}
+
+/// The attention mask over the live grid (`rows × cols`, true = attend) from the per-reference matches
+/// ([`Polarity::Disagreement`] needs them matched with [`AttentionParams::agreement`]).
 pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Polarity) -> Mask {
     let mut mask = Mask::new(live.cols(), live.rows(), true);
-    if polarity == Polarity::None {
-        return mask;
+    match polarity {
+        Polarity::None => return mask,
+        Polarity::Disagreement => {
+            assert!(
+                matches.iter().all(|m| m.agreement.len() == live.len()),
+                "the disagreement polarity combines matches made with AttentionParams::agreement"
+            );
+            for (cell, value) in mask.data_mut().iter_mut().enumerate() {
+                // No median: no reference predicts where the cell lies, so nothing explains it.
+                *value = median(matches.iter().map(|m| m.agreement[cell])).is_none_or(|a| a < AGREEMENT_THRESHOLD);
+            }
+            return mask;
+        }
+        Polarity::Inliers | Polarity::Unexplained => {}
     }
     for m in matches {
         for (cell, value) in mask.data_mut().iter_mut().enumerate() {
@@ -179,7 +280,7 @@ pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Pola
             *value &= match polarity {
                 Polarity::Inliers => explained,
                 Polarity::Unexplained => !explained,
-                Polarity::None => true,
+                Polarity::Disagreement | Polarity::None => true,
             };
         }
     }
@@ -278,11 +379,10 @@ mod tests {
         DescriptorGrid::new(rows, cols, dim, 16, data).unwrap()
     }
 
-    #[test]
-    fn a_shifted_view_matches_and_verifies_and_a_new_patch_is_unexplained() {
-        let (rows, cols) = (12, 16);
+    /// A reference, a live view of it shifted by two columns, and the live cell (row 5, column 7) that
+    /// shows something new.
+    fn shifted_with_a_new_cell(rows: usize, cols: usize) -> (DescriptorGrid, DescriptorGrid, usize) {
         let reference = grid(rows, cols, |r, c| r * cols + c);
-        // The live view is the reference shifted by two columns; one live cell shows something new.
         let new_cell = 5 * cols + 7;
         let live =
             grid(
@@ -292,6 +392,12 @@ mod tests {
                     if r * cols + c == new_cell { rows * cols + 3 } else { r * cols + (c + 2).min(cols - 1) }
                 },
             );
+        (reference, live, new_cell)
+    }
+
+    #[test]
+    fn a_shifted_view_matches_and_verifies_and_a_new_patch_is_unexplained() {
+        let (reference, live, new_cell) = shifted_with_a_new_cell(12, 16);
         let m = match_reference(&live, &reference, &AttentionParams::default());
         assert!(m.matches.contains(&(0, 2)));
         let h = m.homography.expect("a pure shift is a homography");
@@ -380,6 +486,68 @@ mod tests {
             match_sequence(&live_of(rows, cols), &sequence, 2, &params).into_iter().flatten().collect();
         let inliers: Vec<usize> = found.iter().map(ReferenceMatch::inlier_count).collect();
         assert_eq!(inliers, [rows * (cols - 6), rows * (cols - 3), rows * cols]);
+    }
+
+    #[test]
+    fn disagreement_attends_where_the_predicted_position_holds_another_descriptor() {
+        let (rows, cols) = (12, 16);
+        let (reference, live, new_cell) = shifted_with_a_new_cell(rows, cols);
+        let m = match_reference(&live, &reference, &with_agreement());
+        assert!(m.homography.is_some());
+        assert!(match_reference(&live, &reference, &AttentionParams::default()).agreement.is_empty());
+        assert_eq!(m.agreement[new_cell], Some(0.0));
+        assert_eq!(m.agreement[5 * cols + 3], Some(1.0));
+        let attended = combine(&live, std::slice::from_ref(&m), Polarity::Disagreement);
+        // Cells of the last column are predicted outside the reference (no agreement: attended), the second
+        // last on its edge, where the 3 × 3 block still holds their cell.
+        for cell in 0..rows * cols {
+            assert_eq!(attended.data()[cell], cell == new_cell || cell % cols == cols - 1, "cell {cell}");
+        }
+        assert_eq!(Polarity::from_name("disagreement"), Some(Polarity::Disagreement));
+        assert_eq!(Polarity::names(), "inliers, unexplained, disagreement or none");
+    }
+
+    #[test]
+    fn disagreement_takes_the_median_over_the_sequence_and_unexplained_any_reference() {
+        let (rows, cols) = (10, 12);
+        let cell = 4 * cols + 5;
+        let live = live_of(rows, cols);
+        let same = live_of(rows, cols);
+        // The same view, but the cell shows something else (a change between the runs).
+        let changed = grid(rows, cols, |r, c| if r * cols + c == cell { rows * cols + 1 } else { r * cols + c });
+        let attended = |sequence: &[DescriptorGrid], polarity| {
+            let params = AttentionParams { search_radius_cells: None, ..with_agreement() };
+            let found: Vec<ReferenceMatch> =
+                match_sequence(&live, sequence, 0, &params).into_iter().flatten().collect();
+            assert!(found.iter().all(|m| m.homography.is_some()));
+            combine(&live, &found, polarity).data()[cell]
+        };
+        // Agreements 1 and 0: the median 0.5 is below the bound. One reference explains the cell.
+        let two = [same.clone(), changed.clone()];
+        assert!(attended(&two, Polarity::Disagreement));
+        assert!(!attended(&two, Polarity::Unexplained));
+        // 1, 1, 0: the median holds it.
+        assert!(!attended(&[same.clone(), same.clone(), changed.clone()], Polarity::Disagreement));
+        // 0, 0, 1: it does not, though one reference still explains the cell.
+        let mostly_changed = [changed.clone(), changed, same];
+        assert!(attended(&mostly_changed, Polarity::Disagreement));
+        assert!(!attended(&mostly_changed, Polarity::Unexplained));
+    }
+
+    #[test]
+    fn without_a_homography_no_reference_predicts_a_position_and_disagreement_attends_everywhere() {
+        let (rows, cols) = (10, 10);
+        let live = live_of(rows, cols);
+        let unrelated = grid(rows, cols, |_, _| rows * cols + 1);
+        let m = match_reference(&live, &unrelated, &with_agreement());
+        assert!(m.homography.is_none() && m.agreement.iter().all(Option::is_none));
+        assert!(combine(&live, &[m], Polarity::Disagreement).data().iter().all(|&b| b));
+        assert!(combine(&live, &[], Polarity::Disagreement).data().iter().all(|&b| b));
+    }
+
+    /// The default settings, with [`ReferenceMatch::agreement`] computed.
+    fn with_agreement() -> AttentionParams {
+        AttentionParams { agreement: true, ..AttentionParams::default() }
     }
 
     /// The live grid the shifted views are views of.

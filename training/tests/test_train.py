@@ -92,6 +92,7 @@ def fake_preprocess(dataset_root, out, camera=False):
             inliers[:15] = 255
             Image.fromarray(inliers).save(out / rel / "attention_inliers.png")
             Image.fromarray(255 - inliers).save(out / rel / "attention_unexplained.png")
+            Image.fromarray(255 - inliers).save(out / rel / "attention_disagreement.png")
             records.append(
                 {
                     "domain": "flooring",
@@ -100,11 +101,11 @@ def fake_preprocess(dataset_root, out, camera=False):
                     "reference": ["ref00", 0],
                     "sequence_len": 1,
                     **{k: f"{rel}/{k}.png" for k in ("warped", "uncertainty", "seen")},
-                    **{f"attention_{p}": f"{rel}/attention_{p}.png" for p in ("inliers", "unexplained")},
+                    **{f"attention_{p}": f"{rel}/attention_{p}.png" for p in ("inliers", "unexplained", "disagreement")},
                 }
             )
     manifest = {
-        "format_version": 2,
+        "format_version": 3,
         "dataset": str(dataset_root),
         "dataset_seed": 7,
         "working_size": [192, 128],

@@ -22,8 +22,8 @@ from torch.nn import functional as F
 
 from .sim import Dataset
 
-FORMAT_VERSION = 2
-POLARITIES = ("inliers", "unexplained", "none")
+FORMAT_VERSION = 3
+POLARITIES = ("inliers", "unexplained", "disagreement", "none")
 
 
 @dataclass
