@@ -40,8 +40,9 @@ pub struct DetectOptions {
     /// Stage 4's product with the alignment certainty; default: the model's (`changedet.uncertainty_product`,
     /// chosen on its validation data; on when the model does not say).
     pub uncertainty: Option<bool>,
-    /// Attention polarity, `inliers`, `unexplained`, `disagreement` or `none`; default: the one the model was trained with.
-    /// A name, checked with the other options (an unknown one is `invalid_argument` on both protocols).
+    /// Attention polarity, `inliers`, `unexplained`, `disagreement` or `none`; default: the one the model
+    /// was trained with. A name, checked with the other options (an unknown one is `invalid_argument` on
+    /// both protocols).
     #[schema(value_type = Option<Polarity>, example = "unexplained")]
     pub polarity: Option<String>,
     /// Threshold on the change confidence, in (0, 1); default: the model's for the scoring in use.
