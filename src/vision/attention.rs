@@ -244,8 +244,10 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The median of the values present (the mean of the middle two for an even count); `None` when none is.
-fn median(values: impl Iterator<Item = Option<f32>>) -> Option<f32> {
-    let mut present: Vec<f32> = values.flatten().collect();
+/// `present` is scratch space, reused across cells so that a mask allocates once.
+fn median(values: impl Iterator<Item = Option<f32>>, present: &mut Vec<f32>) -> Option<f32> {
+    present.clear();
+    present.extend(values.flatten());
     present.sort_by(f32::total_cmp);
     let mid = present.len() / 2;
     match present.len() {
@@ -266,9 +268,11 @@ pub fn combine(live: &DescriptorGrid, matches: &[ReferenceMatch], polarity: Pola
                 matches.iter().all(|m| m.agreement.len() == live.len()),
                 "the disagreement polarity combines matches made with AttentionParams::agreement"
             );
+            let mut present = Vec::with_capacity(matches.len());
             for (cell, value) in mask.data_mut().iter_mut().enumerate() {
                 // No median: no reference predicts where the cell lies, so nothing explains it.
-                *value = median(matches.iter().map(|m| m.agreement[cell])).is_none_or(|a| a < AGREEMENT_THRESHOLD);
+                *value = median(matches.iter().map(|m| m.agreement[cell]), &mut present)
+                    .is_none_or(|a| a < AGREEMENT_THRESHOLD);
             }
             return mask;
         }
