@@ -6,7 +6,7 @@ import random
 import pytest
 import torch
 
-from changedet_training.data.augment import Augment, augment, deformed, relit
+from changedet_training.data.augment import Augment, augment, deformed, relit, with_false_alarms
 
 
 def _batch(n=4, H=64, W=96, grid=(8, 12)):
@@ -104,10 +104,28 @@ def test_relighting_stays_within_its_bounds():
     assert not torch.allclose(out, grey)
 
 
+def test_attention_false_alarms_only_add_cells_and_keep_the_frames_and_labels():
+    live, ref, att, mask = _batch()
+    att[:, 0, 2:4, 3:6] = 1.0
+    config = Augment(shared=0.0, appear=0.0, photometric=False, attention=1.0)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(13))
+    assert torch.equal(new_live, live) and torch.equal(new_ref, ref) and torch.equal(new_mask, mask)
+    assert new_att.bool()[att.bool()].all(), "an attended cell stays attended"
+    assert (new_att > att).any(), "cells are switched on"
+    assert set(new_att.unique().tolist()) <= {0.0, 1.0}
+
+
+def test_the_share_of_false_alarm_cells_varies_from_sample_to_sample():
+    empty = torch.zeros(1, 30, 40)
+    shares = [with_false_alarms(empty, random.Random(seed)).mean().item() for seed in range(40)]
+    assert min(shares) < 0.2 and max(shares) > 0.8, "from a few cells up to nearly the whole frame"
+    assert torch.equal(with_false_alarms(torch.ones(1, 30, 40), random.Random(0)), torch.ones(1, 30, 40))
+
+
 def test_augmentation_is_repeatable_and_leaves_its_input_alone():
     batch = _batch()
     copies = [t.clone() for t in batch]
-    every = Augment(deform=0.5, relight=0.5)
+    every = Augment(deform=0.5, relight=0.5, attention=0.5)
     a = augment(batch, every, random.Random(11))
     b = augment(batch, every, random.Random(11))
     assert all(torch.equal(x, y) for x, y in zip(a, b))
@@ -123,6 +141,7 @@ def test_augmentation_is_repeatable_and_leaves_its_input_alone():
         {"gain": 1.0},
         {"deform": 1.5},
         {"relight": -0.1},
+        {"attention": 1.5},
         {"max_deform": -1.0},
         {"relight_gain": 1.0},
     ],

@@ -25,9 +25,19 @@ per identical store pair, 0 on flooring). Augmentations, applied per sample afte
   ±15 %. Runs differ in illumination (``src/sim/runs.rs::sample_lighting``: tint, sun direction, lamps,
   exposure), and five training sites show the detector only some fifteen such pairs; labels stay.
 
-The last two are off by default and not in the Makefile's recipe: trained with them, the flooring model
-scored better on the flooring test site and worse on the three unseen domains (docs/results.md, seventh
-session); they stay as options so that experiment can be repeated.
+- **attention false alarms** (``attention``): extra attention cells switched on, each unattended cell
+  with one probability per sample drawn uniformly in [0, 1] (so from a few cells up to the whole frame);
+  labels stay. On the training flooring sites the mask is a clean blob around each change (98 % of the
+  changed pixels in a quarter of the frame), so "attended" alone predicts "changed" and the detector
+  learns that shortcut instead of comparing the frames. On the store the mask flags a quarter of the
+  frame where little changed, and the shortcut fails there (docs/results.md, thirtieth session). With
+  the whole mask on, a sample is what the baseline sees. A no-op for the baseline, whose mask is all ones.
+
+The last three are off by default and not in the Makefile's recipe. Trained with the deformation and
+the relighting, the flooring model scored better on the flooring test site and worse on the three unseen
+domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
+attention gained a little over two seeds but stayed below the baseline (thirtieth session). They stay as
+options so those experiments can be repeated.
 
 The draws use the training run's seeded ``random.Random``, so a resumed or repeated run sees the same
 batches.
@@ -62,14 +72,18 @@ class Augment:
     max_deform: float = 4.0
     relight: float = 0.0
     relight_gain: float = 0.15
+    attention: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.shared <= 1.0 and 0.0 <= self.appear <= 1.0 and self.shared + self.appear <= 1.0):
             raise ValueError(f"shared ({self.shared}) and appear ({self.appear}) must be probabilities summing to ≤ 1")
         if self.max_shift < 0 or not 0.0 <= self.gain < 1.0:
             raise ValueError(f"max_shift must be ≥ 0 and gain in [0, 1), got {self.max_shift} and {self.gain}")
-        if not (0.0 <= self.deform <= 1.0 and 0.0 <= self.relight <= 1.0):
-            raise ValueError(f"deform ({self.deform}) and relight ({self.relight}) must be probabilities")
+        if not all(0.0 <= p <= 1.0 for p in (self.deform, self.relight, self.attention)):
+            raise ValueError(
+                f"deform ({self.deform}), relight ({self.relight}) and attention ({self.attention})"
+                " must be probabilities"
+            )
         if self.max_deform < 0 or not 0.0 <= self.relight_gain < 1.0:
             raise ValueError(
                 f"max_deform must be ≥ 0 and relight_gain in [0, 1), got {self.max_deform} and {self.relight_gain}"
@@ -78,7 +92,7 @@ class Augment:
     @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        return self.shared > 0 or self.appear > 0 or self.deform > 0 or self.relight > 0
+        return self.shared > 0 or self.appear > 0 or self.deform > 0 or self.relight > 0 or self.attention > 0
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -119,6 +133,14 @@ def relit(image: torch.Tensor, max_gain: float, rng: random.Random) -> torch.Ten
     return (image.clamp(0, 1) ** gamma * gains * ramp).clamp(0, 1)
 
 
+def with_false_alarms(attention: torch.Tensor, rng: random.Random) -> torch.Tensor:
+    """[1,h,w] 0/1 → a copy with each unattended cell switched on with one probability drawn in [0, 1]."""
+    share = rng.random()
+    generator = torch.Generator().manual_seed(rng.getrandbits(63))
+    extra = torch.rand(attention.shape, generator=generator) < share
+    return torch.where(extra, torch.ones_like(attention), attention)
+
+
 def augment(
     batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], config: Augment, rng: random.Random
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -144,6 +166,8 @@ def augment(
             else:
                 mask[i][where] = 1
                 att[i, 0][_cells(where, att.shape[-2:])] = 1.0
+        if config.attention > 0 and rng.random() < config.attention:
+            att[i] = with_false_alarms(att[i], rng)
         if config.deform > 0 and rng.random() < config.deform:
             ref[i] = deformed(ref[i], config.max_deform, rng)
         if config.photometric:
