@@ -92,7 +92,7 @@ class Augment:
     @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        return self.shared > 0 or self.appear > 0 or self.deform > 0 or self.relight > 0 or self.attention > 0
+        return any(p > 0 for p in (self.shared, self.appear, self.deform, self.relight, self.attention))
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -138,7 +138,7 @@ def with_false_alarms(attention: torch.Tensor, rng: random.Random) -> torch.Tens
     share = rng.random()
     generator = torch.Generator().manual_seed(rng.getrandbits(63))
     extra = torch.rand(attention.shape, generator=generator) < share
-    return torch.where(extra, torch.ones_like(attention), attention)
+    return attention.masked_fill(extra, 1.0)
 
 
 def augment(
