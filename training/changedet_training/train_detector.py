@@ -7,8 +7,9 @@ What the shipped detector uses on top (``losses.py``, ``data/crops.py`` and ``da
 ``--lr-schedule cosine`` (decay to 0 by the last step, computed from the step so a resumed run continues
 it), ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
 frame only); ``--augment-deform`` / ``--augment-relight`` (the reference slightly misaligned, one frame
-relit) and ``--augment-attention`` (extra attention cells switched on) were tried and are not in the
-Makefile recipe (docs/results.md, seventh and thirtieth sessions). Seeded; the run
+relit), ``--augment-attention`` (extra attention cells switched on) and ``--augment-shared-attended``
+(the cells of objects pasted into both frames attended) were tried and are not in the Makefile recipe
+(docs/results.md, seventh, thirtieth and thirty-first sessions). Seeded; the run
 directory holds a resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel
 precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
 that maximises F1 there, scored both ways the service can score (probability × alignment certainty, and
@@ -165,6 +166,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--augment-attention", type=float, default=0.0, help="chance per sample of extra attention cells switched on"
     )
+    p.add_argument(
+        "--augment-shared-attended",
+        type=float,
+        default=0.0,
+        help="chance per shared paste that its cells are attended too",
+    )
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
     try:
@@ -174,6 +181,7 @@ def main(argv: list[str] | None = None) -> None:
             deform=args.augment_deform,
             relight=args.augment_relight,
             attention=args.augment_attention,
+            shared_attended=args.augment_shared_attended,
         )
     except ValueError as err:
         p.error(str(err))

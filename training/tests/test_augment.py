@@ -37,6 +37,19 @@ def test_objects_pasted_exactly_into_both_frames_are_no_change():
     assert torch.equal(new_att, att)
 
 
+def test_an_attended_shared_paste_is_a_false_alarm_the_frames_must_refute():
+    live, ref, att, mask = _batch()
+    config = Augment(shared=1.0, appear=0.0, photometric=False, shared_attended=1.0)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(5))
+    pasted = _changed(new_live, live) | _changed(new_ref, ref)
+    assert pasted.any() and not new_mask.bool()[pasted].any(), "the object is in both frames: no change"
+    cells = torch.nn.functional.adaptive_max_pool2d(pasted[:, None].float(), att.shape[-2:]) > 0
+    assert new_att.bool()[cells].all(), "both copies' cells are attended"
+    assert not new_att.bool()[~cells].any(), "and no other cell"
+    unattended = augment((live, ref, att, mask), Augment(shared=1.0, appear=0.0, photometric=False), random.Random(5))
+    assert torch.equal(unattended[2], att), "off, a shared paste leaves the attention alone"
+
+
 def test_a_misaligned_shared_paste_still_is_no_change():
     live, ref, att, mask = _batch()
     config = Augment(shared=1.0, appear=0.0, photometric=False)
@@ -125,7 +138,7 @@ def test_the_share_of_false_alarm_cells_varies_from_sample_to_sample():
 def test_augmentation_is_repeatable_and_leaves_its_input_alone():
     batch = _batch()
     copies = [t.clone() for t in batch]
-    every = Augment(deform=0.5, relight=0.5, attention=0.5)
+    every = Augment(deform=0.5, relight=0.5, attention=0.5, shared_attended=0.5)
     a = augment(batch, every, random.Random(11))
     b = augment(batch, every, random.Random(11))
     assert all(torch.equal(x, y) for x, y in zip(a, b))
@@ -142,6 +155,7 @@ def test_augmentation_is_repeatable_and_leaves_its_input_alone():
         {"deform": 1.5},
         {"relight": -0.1},
         {"attention": 1.5},
+        {"shared_attended": -0.5},
         {"max_deform": -1.0},
         {"relight_gain": 1.0},
     ],

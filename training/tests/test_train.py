@@ -155,6 +155,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
         "relight": 0.0,
         "relight_gain": 0.15,
         "attention": 0.0,
+        "shared_attended": 0.0,
     }
 
     # Several sites train one model; a held-out site validates it (all of its frames).

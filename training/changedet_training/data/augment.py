@@ -32,11 +32,17 @@ per identical store pair, 0 on flooring). Augmentations, applied per sample afte
   learns that shortcut instead of comparing the frames. On the store the mask flags a quarter of the
   frame where little changed, and the shortcut fails there (docs/results.md, thirtieth session). With
   the whole mask on, a sample is what the baseline sees. A no-op for the baseline, whose mask is all ones.
+- **attended shared pastes** (``shared_attended``): a shared distractor's cells (both copies) switched on
+  as well, so the mask flags an object that is in both frames. The false alarms of the unseen domains are
+  not scattered cells but clusters on objects whose descriptors disagree between the frames (the store's
+  shelves); here such a cluster looks exactly like the attention over a pasted change, and only comparing
+  the frames tells the two apart. A no-op for the baseline.
 
-The last three are off by default and not in the Makefile's recipe. Trained with the deformation and
+The last four are off by default and not in the Makefile's recipe. Trained with the deformation and
 the relighting, the flooring model scored better on the flooring test site and worse on the three unseen
 domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
-attention gained a little over two seeds but stayed below the baseline (thirtieth session). They stay as
+attention gained a little over two seeds but stayed below the baseline (thirtieth session). With every
+shared paste attended, it lost on both seeds (thirty-first session). They stay as
 options so those experiments can be repeated.
 
 The draws use the training run's seeded ``random.Random``, so a resumed or repeated run sees the same
@@ -73,16 +79,17 @@ class Augment:
     relight: float = 0.0
     relight_gain: float = 0.15
     attention: float = 0.0
+    shared_attended: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.shared <= 1.0 and 0.0 <= self.appear <= 1.0 and self.shared + self.appear <= 1.0):
             raise ValueError(f"shared ({self.shared}) and appear ({self.appear}) must be probabilities summing to ≤ 1")
         if self.max_shift < 0 or not 0.0 <= self.gain < 1.0:
             raise ValueError(f"max_shift must be ≥ 0 and gain in [0, 1), got {self.max_shift} and {self.gain}")
-        if not all(0.0 <= p <= 1.0 for p in (self.deform, self.relight, self.attention)):
+        if not all(0.0 <= p <= 1.0 for p in (self.deform, self.relight, self.attention, self.shared_attended)):
             raise ValueError(
-                f"deform ({self.deform}), relight ({self.relight}) and attention ({self.attention})"
-                " must be probabilities"
+                f"deform ({self.deform}), relight ({self.relight}), attention ({self.attention}) and"
+                f" shared_attended ({self.shared_attended}) must be probabilities"
             )
         if self.max_deform < 0 or not 0.0 <= self.relight_gain < 1.0:
             raise ValueError(
@@ -92,7 +99,8 @@ class Augment:
     @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        return any(p > 0 for p in (self.shared, self.appear, self.deform, self.relight, self.attention))
+        probabilities = (self.shared, self.appear, self.deform, self.relight, self.attention, self.shared_attended)
+        return any(p > 0 for p in probabilities)
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -163,6 +171,8 @@ def augment(
                 ref_where = _shifted(where, sy, sx)
                 ref[i] = torch.where(ref_where, (_shifted(pixels, sy, sx) * gain).clamp(0, 1), ref[i])
                 mask[i][where | ref_where] = 0
+                if config.shared_attended > 0 and rng.random() < config.shared_attended:
+                    att[i, 0][_cells(where | ref_where, att.shape[-2:])] = 1.0
             else:
                 mask[i][where] = 1
                 att[i, 0][_cells(where, att.shape[-2:])] = 1.0
