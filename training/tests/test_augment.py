@@ -21,6 +21,11 @@ def _batch(n=4, H=64, W=96, grid=(8, 12)):
     return live, live.clone(), torch.zeros(n, 1, *grid), mask
 
 
+def _cells_under(pixels: torch.Tensor, att: torch.Tensor) -> torch.Tensor:
+    """[N,H,W] bool → [N,1,h,w] bool: the attention cells that hold any of ``pixels``."""
+    return torch.nn.functional.adaptive_max_pool2d(pixels[:, None].float(), att.shape[-2:]) > 0
+
+
 def _changed(after: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
     return (after - before).abs().amax(1) > 1e-6
 
@@ -43,7 +48,7 @@ def test_an_attended_shared_paste_is_a_false_alarm_the_frames_must_refute():
     new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(5))
     pasted = _changed(new_live, live) | _changed(new_ref, ref)
     assert pasted.any() and not new_mask.bool()[pasted].any(), "the object is in both frames: no change"
-    cells = torch.nn.functional.adaptive_max_pool2d(pasted[:, None].float(), att.shape[-2:]) > 0
+    cells = _cells_under(pasted, att)
     assert new_att.bool()[cells].all(), "both copies' cells are attended"
     assert not new_att.bool()[~cells].any(), "and no other cell"
     unattended = augment((live, ref, att, mask), Augment(shared=1.0, appear=0.0, photometric=False), random.Random(5))
@@ -67,7 +72,7 @@ def test_objects_pasted_into_the_live_frame_only_are_changes_under_attention():
     assert pasted.any() and torch.equal(new_ref, ref)
     assert new_mask.bool()[pasted].all(), "every pasted pixel is labelled changed"
     assert torch.equal(new_mask.bool() & ~pasted, mask.bool() & ~pasted)
-    cells = torch.nn.functional.adaptive_max_pool2d(pasted[:, None].float(), att.shape[-2:]) > 0
+    cells = _cells_under(pasted, att)
     assert new_att.bool()[cells].all() and not new_att.bool()[~cells].any()
 
 

@@ -42,8 +42,8 @@ The last four are off by default and not in the Makefile's recipe. Trained with 
 the relighting, the flooring model scored better on the flooring test site and worse on the three unseen
 domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
 attention gained a little over two seeds but stayed below the baseline (thirtieth session). With every
-shared paste attended, it lost on both seeds (thirty-first session). They stay as
-options so those experiments can be repeated.
+shared paste attended, it lost on both seeds (thirty-first session). They stay as options so those
+experiments can be repeated.
 
 The draws use the training run's seeded ``random.Random``, so a resumed or repeated run sees the same
 batches.
@@ -86,7 +86,7 @@ class Augment:
             raise ValueError(f"shared ({self.shared}) and appear ({self.appear}) must be probabilities summing to ≤ 1")
         if self.max_shift < 0 or not 0.0 <= self.gain < 1.0:
             raise ValueError(f"max_shift must be ≥ 0 and gain in [0, 1), got {self.max_shift} and {self.gain}")
-        if not all(0.0 <= p <= 1.0 for p in (self.deform, self.relight, self.attention, self.shared_attended)):
+        if not all(0.0 <= p <= 1.0 for p in self._tried):
             raise ValueError(
                 f"deform ({self.deform}), relight ({self.relight}), attention ({self.attention}) and"
                 f" shared_attended ({self.shared_attended}) must be probabilities"
@@ -97,19 +97,24 @@ class Augment:
             )
 
     @property
+    def _tried(self) -> tuple[float, ...]:
+        """The probabilities of the tried augmentations, off by default (see the module doc)."""
+        return (self.deform, self.relight, self.attention, self.shared_attended)
+
+    @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        probabilities = (self.shared, self.appear, self.deform, self.relight, self.attention, self.shared_attended)
-        return any(p > 0 for p in probabilities)
+        return any(p > 0 for p in (self.shared, self.appear, *self._tried))
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
     return torch.roll(t, shifts=(dy, dx), dims=(-2, -1))
 
 
-def _cells(pixels: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-    """[H,W] bool → [h,w] bool: the attention cells that hold any of ``pixels``."""
-    return F.adaptive_max_pool2d(pixels[None, None].float(), grid)[0, 0] > 0
+def _attend(attention: torch.Tensor, pixels: torch.Tensor) -> None:
+    """Switches on, in place, the cells of ``attention`` [1,h,w] that hold any of ``pixels`` [H,W] bool."""
+    cells = F.adaptive_max_pool2d(pixels[None, None].float(), attention.shape[-2:])[0, 0] > 0
+    attention[0][cells] = 1.0
 
 
 def _channel_gains(spread: float, rng: random.Random) -> torch.Tensor:
@@ -172,10 +177,10 @@ def augment(
                 ref[i] = torch.where(ref_where, (_shifted(pixels, sy, sx) * gain).clamp(0, 1), ref[i])
                 mask[i][where | ref_where] = 0
                 if config.shared_attended > 0 and rng.random() < config.shared_attended:
-                    att[i, 0][_cells(where | ref_where, att.shape[-2:])] = 1.0
+                    _attend(att[i], where | ref_where)
             else:
                 mask[i][where] = 1
-                att[i, 0][_cells(where, att.shape[-2:])] = 1.0
+                _attend(att[i], where)
         if config.attention > 0 and rng.random() < config.attention:
             att[i] = with_false_alarms(att[i], rng)
         if config.deform > 0 and rng.random() < config.deform:
