@@ -74,6 +74,12 @@ clean-deps: ## Remove the project-local tools
 # PyTorch and friends go into the git-ignored .venv/ at the repo root; `make test` never needs them.
 VENV        := $(CURDIR)/.venv
 VPY         := $(VENV)/bin/python
+# The detector's training runs: each step allocates and frees tensors of tens of MB, which glibc serves by
+# mmap and hands back to the kernel, so every step page-faults and zeroes them again (a fifth of the CPU
+# time went to the kernel). Kept on the heap and never trimmed, a step of two runs side by side takes
+# 1.6-1.7 s instead of 2.3-2.4 s, with the same weights bit for bit and no more memory (docs/results.md,
+# thirty-second session).
+TRAIN_PY    := MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=100000000000 $(VPY)
 CHANGEDET   ?= $(CARGO) run --quiet --release --bin changedet --
 SIM         ?= $(CHANGEDET) sim
 MODEL_DATA  ?= $(CURDIR)/data/training
@@ -161,7 +167,7 @@ DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop
 	--dice 1 --augment-shared 0.5 --augment-appear 0.25 --lr 1e-3 --lr-schedule cosine --threads 1
 DETECTOR_STEPS ?= 1000
 # $(call train_domain,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
-train_domain = cd training && $(VPY) -m changedet_training.train_detector --warp pipeline --domains $(1) \
+train_domain = cd training && $(TRAIN_PY) -m changedet_training.train_detector --warp pipeline --domains $(1) \
 	--preprocessed $(MODEL_DATA)/pre-$(1) $(foreach s,$(TRAIN_SITES),$(MODEL_DATA)/pre-$(1)-$(s)) \
 	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) \
 	--run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
@@ -182,7 +188,7 @@ train-detector-store-baseline: $(VPY) $(call domain_pre,store) ## Its baseline (
 	$(call train_domain,store,none)
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
-	cd training && $(VPY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
+	cd training && $(TRAIN_PY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
 	  --warp gt-flow --run $(CKPT)/detector-lite-dev --steps 120 --batch 2
 
 eval: $(MODEL_DATA)/sim-test/manifest.json $(ORT_LIB) ## changedet eval of the shipped detector on unseen sites (docs/results.md)
