@@ -162,27 +162,30 @@ domain_pre = $(MODEL_DATA)/pre-$(1)/preprocess.json $(foreach s,$(TRAIN_SITES) $
 # The shipped recipe (training/changedet_training/train_detector.py says why each part is there): class-
 # weighted cross-entropy + Dice, aligned 192x256 crops, objects pasted into both frames (no change) or the
 # live frame (change), Adam 1e-3 with cosine decay; one thread per run so a proposed model and its baseline
-# train side by side (`make -j2 train-detector train-detector-baseline`).
-DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --batch 8 --crop 192x256 --change-weight auto \
-	--dice 1 --augment-shared 0.5 --augment-appear 0.25 --lr 1e-3 --lr-schedule cosine --threads 1
-DETECTOR_STEPS ?= 1000
+# train side by side (`make -j2 train-detector train-detector-baseline`). 2000 steps and seed 1 since the
+# thirty-third session: the shipped default's (validation chose it over the 1000-step seed-0 model,
+# docs/results.md, thirty-second session).
+DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --seed $(DETECTOR_SEED) --batch 8 --crop 192x256 \
+	--change-weight auto --dice 1 --augment-shared 0.5 --augment-appear 0.25 --lr 1e-3 --lr-schedule cosine --threads 1
+DETECTOR_STEPS ?= 2000
+DETECTOR_SEED ?= 1
 # $(call train_domain,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
 train_domain = cd training && $(TRAIN_PY) -m changedet_training.train_detector --warp pipeline --domains $(1) \
 	--preprocessed $(MODEL_DATA)/pre-$(1) $(foreach s,$(TRAIN_SITES),$(MODEL_DATA)/pre-$(1)-$(s)) \
 	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) \
 	--run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
 
-# The default detector's attention polarity; `DETECTOR_POLARITY=disagreement` trains (and exports) the
-# twenty-ninth session's variant (docs/results.md).
-DETECTOR_POLARITY ?= unexplained
-train-detector: $(VPY) $(call domain_pre,flooring) ## The default detector: five flooring sites, attention `unexplained`
+# The default detector's attention polarity, `disagreement` since the thirty-third session (the twenty-ninth
+# session's; docs/results.md); `DETECTOR_POLARITY=unexplained` trains (and exports) the earlier default's.
+DETECTOR_POLARITY ?= disagreement
+train-detector: $(VPY) $(call domain_pre,flooring) ## The default detector: five flooring sites, attention `disagreement`
 	$(call train_domain,flooring,$(DETECTOR_POLARITY))
 
 train-detector-baseline: $(VPY) $(call domain_pre,flooring) ## The baseline: same data, seed and steps, attention = ones
 	$(call train_domain,flooring,none)
 
 train-detector-store: $(VPY) $(call domain_pre,store) ## Cross-domain table: the same recipe on five store sites
-	$(call train_domain,store,unexplained)
+	$(call train_domain,store,$(DETECTOR_POLARITY))
 
 train-detector-store-baseline: $(VPY) $(call domain_pre,store) ## Its baseline (attention = ones)
 	$(call train_domain,store,none)
