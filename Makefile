@@ -89,6 +89,10 @@ MODEL_DATA  ?= $(CURDIR)/data/training
 # (give such data its own MODEL_DATA: one model's sites must all have the camera or all lack it).
 PREPROCESS_FLAGS ?= --camera
 CKPT        ?= $(MODEL_DATA)/checkpoints
+# The training and export rules run from training/, so a relative MODEL_DATA or CKPT given on the command
+# line (`make CKPT=data/training/run1 train-detector`) is made absolute here, from the repository root.
+override MODEL_DATA := $(abspath $(MODEL_DATA))
+override CKPT := $(abspath $(CKPT))
 
 .PHONY: models-env training-test training-test-all export train-descriptor eval-descriptor train-detector \
 	train-detector-baseline train-detector-store train-detector-store-baseline train-detector-dev eval export-descriptor export-detector rescore-detector \
