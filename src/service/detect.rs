@@ -43,7 +43,7 @@ pub struct DetectOptions {
     /// Attention polarity, `inliers`, `unexplained`, `disagreement` or `none`; default: the one the model
     /// was trained with. A name, checked with the other options (an unknown one is `invalid_argument` on
     /// both protocols).
-    #[schema(value_type = Option<Polarity>, example = "unexplained")]
+    #[schema(value_type = Option<Polarity>, example = "disagreement")]
     pub polarity: Option<String>,
     /// Threshold on the change confidence, in (0, 1); default: the model's for the scoring in use.
     pub threshold: Option<f32>,
