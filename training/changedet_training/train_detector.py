@@ -7,9 +7,10 @@ What the shipped detector uses on top (``losses.py``, ``data/crops.py`` and ``da
 ``--lr-schedule cosine`` (decay to 0 by the last step, computed from the step so a resumed run continues
 it), ``--augment-shared`` / ``--augment-appear`` (objects pasted into both frames, or into the live
 frame only); ``--augment-deform`` / ``--augment-relight`` (the reference slightly misaligned, one frame
-relit), ``--augment-attention`` (extra attention cells switched on) and ``--augment-shared-attended``
-(the cells of objects pasted into both frames attended) were tried and are not in the Makefile recipe
-(docs/results.md, seventh, thirtieth and thirty-first sessions). Seeded; the run
+relit), ``--augment-attention`` (extra attention cells switched on), ``--augment-shared-attended``
+(the cells of objects pasted into both frames attended) and ``--augment-disappear`` (objects pasted into
+the reference only, removals) were tried and are not in the Makefile recipe (docs/results.md, seventh,
+thirtieth, thirty-first and thirty-fourth sessions). Seeded; the run
 directory holds a resumable ``last.pt``, ``train.log`` and, at the end, ``metrics.json``: pixel
 precision/recall/F1 on the validation run at 0.5 and at the threshold of 0.01–0.95
 that maximises F1 there, scored both ways the service can score (probability × alignment certainty, and
@@ -161,6 +162,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
     p.add_argument("--augment-shared", type=float, default=0.0, help="chance per sample of a paste into both frames")
     p.add_argument("--augment-appear", type=float, default=0.0, help="chance per sample of a paste into the live frame")
+    p.add_argument(
+        "--augment-disappear", type=float, default=0.0, help="chance per sample of a paste into the reference only"
+    )
     p.add_argument("--augment-deform", type=float, default=0.0, help="chance per sample of a deformed reference")
     p.add_argument("--augment-relight", type=float, default=0.0, help="chance per sample of one frame relit")
     p.add_argument(
@@ -178,6 +182,7 @@ def main(argv: list[str] | None = None) -> None:
         augmentation = Augment(
             shared=args.augment_shared,
             appear=args.augment_appear,
+            disappear=args.augment_disappear,
             deform=args.augment_deform,
             relight=args.augment_relight,
             attention=args.augment_attention,

@@ -76,6 +76,18 @@ def test_objects_pasted_into_the_live_frame_only_are_changes_under_attention():
     assert new_att.bool()[cells].all() and not new_att.bool()[~cells].any()
 
 
+def test_objects_pasted_into_the_reference_only_are_removals_under_attention():
+    live, ref, att, mask = _batch()
+    config = Augment(shared=0.0, appear=0.0, disappear=1.0, photometric=False)
+    new_live, new_ref, new_att, new_mask = augment((live, ref, att, mask), config, random.Random(7))
+    pasted = _changed(new_ref, ref)
+    assert pasted.any() and torch.equal(new_live, live), "the live frame shows what was left behind"
+    assert new_mask.bool()[pasted].all(), "where the reference's object is gone, the live frame changed"
+    assert torch.equal(new_mask.bool() & ~pasted, mask.bool() & ~pasted)
+    cells = _cells_under(pasted, att)
+    assert new_att.bool()[cells].all() and not new_att.bool()[~cells].any()
+
+
 def test_colour_changes_alike_in_both_frames():
     live, ref, att, mask = _batch()
     config = Augment(shared=0.0, appear=0.0)
@@ -154,6 +166,8 @@ def test_augmentation_is_repeatable_and_leaves_its_input_alone():
     "kwargs",
     [
         {"shared": 0.8, "appear": 0.5},
+        {"shared": 0.5, "appear": 0.25, "disappear": 0.5},
+        {"disappear": -0.1},
         {"shared": -0.1},
         {"max_shift": -1},
         {"gain": 1.0},

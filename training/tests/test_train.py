@@ -147,6 +147,7 @@ def test_detector_trains_on_preprocess_output_and_picks_its_threshold_on_validat
     assert info["augment"] == {
         "shared": 0.5,
         "appear": 0.25,
+        "disappear": 0.0,
         "max_shift": 2,
         "gain": 0.1,
         "photometric": True,

@@ -13,6 +13,13 @@ per identical store pair, 0 on flooring). Augmentations, applied per sample afte
 - **pasted changes** (``appear``): the same kind of pasted objects in the live frame only, labelled
   "changed", with the attention cells under them set to 1 (an object the reference cannot explain is what
   the attention marks). Positives then come from more than the five training sites' own changes.
+- **removed objects** (``disappear``): the same kind of pasted objects in the *reference* only, labelled
+  "changed" in the live frame (which shows what the object hid), with the attention cells under them set
+  to 1. The pastes above only ever add an object to the live frame, so the detector saw a reference-only
+  object just in the training sites' own removals: small objects far away on the floor. On the store's
+  test site, where nearly every changed pixel is a removed box on a shelf, the shipped model gave a
+  median change probability of 0.01 under a removed box that the warped reference shows plainly and the
+  attention mask covers entirely (docs/results.md, thirty-fourth session).
 - **photometric** (``photometric``, on by default): one random per-channel gain (0.8–1.2) and channel order
   for both frames of a sample, so colour alone says nothing about change.
 - **deformed reference** (``deform``): the warped reference resampled through a smooth random displacement
@@ -38,9 +45,12 @@ per identical store pair, 0 on flooring). Augmentations, applied per sample afte
   shelves); here such a cluster looks exactly like the attention over a pasted change, and only comparing
   the frames tells the two apart. A no-op for the baseline.
 
-The last four are off by default and not in the Makefile's recipe. Trained with the deformation and
-the relighting, the flooring model scored better on the flooring test site and worse on the three unseen
-domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
+The removed objects and the last four are off by default and not in the Makefile's recipe. With removed
+objects in a quarter of the samples (2000 steps), the model with attention and its baseline both gained on
+the three unseen domains and lost on flooring, its validation site included; at 1000 steps only the
+validation moved, down (thirty-fourth session). Trained with
+the deformation and the relighting, the flooring model scored better on the flooring test site and worse
+on the three unseen domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
 attention gained a little over two seeds but stayed below the baseline (thirtieth session). With every
 shared paste attended, it lost on both seeds (thirty-first session). They stay as options so those
 experiments can be repeated.
@@ -71,6 +81,7 @@ class Augment:
 
     shared: float = 0.5
     appear: float = 0.25
+    disappear: float = 0.0
     max_shift: int = 2
     gain: float = 0.1
     photometric: bool = True
@@ -82,8 +93,12 @@ class Augment:
     shared_attended: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.shared <= 1.0 and 0.0 <= self.appear <= 1.0 and self.shared + self.appear <= 1.0):
-            raise ValueError(f"shared ({self.shared}) and appear ({self.appear}) must be probabilities summing to ≤ 1")
+        pastes = (self.shared, self.appear, self.disappear)
+        if not (all(0.0 <= p <= 1.0 for p in pastes) and sum(pastes) <= 1.0):
+            raise ValueError(
+                f"shared ({self.shared}), appear ({self.appear}) and disappear ({self.disappear}) must be"
+                " probabilities summing to ≤ 1"
+            )
         if self.max_shift < 0 or not 0.0 <= self.gain < 1.0:
             raise ValueError(f"max_shift must be ≥ 0 and gain in [0, 1), got {self.max_shift} and {self.gain}")
         if not all(0.0 <= p <= 1.0 for p in self._tried):
@@ -104,7 +119,7 @@ class Augment:
     @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        return any(p > 0 for p in (self.shared, self.appear, *self._tried))
+        return any(p > 0 for p in (self.shared, self.appear, self.disappear, *self._tried))
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -165,12 +180,12 @@ def augment(
     for i in range(n):
         draw = rng.random()
         donors = [j for j in with_objects if j != i]
-        if draw < config.shared + config.appear and donors:
+        if draw < config.shared + config.appear + config.disappear and donors:
             j = rng.choice(donors)
             dy, dx = rng.randrange(-H // 2, H // 2), rng.randrange(-W // 2, W // 2)
             where, pixels = _shifted(objects[j], dy, dx), _shifted(batch[0][j], dy, dx)
-            live[i] = torch.where(where, pixels, live[i])
             if draw < config.shared:
+                live[i] = torch.where(where, pixels, live[i])
                 sy, sx = (rng.randint(-config.max_shift, config.max_shift) for _ in range(2))
                 gain = 1.0 + rng.uniform(-config.gain, config.gain)
                 ref_where = _shifted(where, sy, sx)
@@ -179,6 +194,10 @@ def augment(
                 if config.shared_attended > 0 and rng.random() < config.shared_attended:
                     _attend(att[i], where | ref_where)
             else:
+                # A paste into the live frame appeared; one into the reference was removed. Either way the
+                # live pixels under it show what the reference does not.
+                changed = live if draw < config.shared + config.appear else ref
+                changed[i] = torch.where(where, pixels, changed[i])
                 mask[i][where] = 1
                 _attend(att[i], where)
         if config.attention > 0 and rng.random() < config.attention:
