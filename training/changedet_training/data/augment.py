@@ -48,10 +48,10 @@ per identical store pair, 0 on flooring). Augmentations, applied per sample afte
 The removed objects and the last four are off by default and not in the Makefile's recipe. With removed
 objects in a quarter of the samples (2000 steps), the model with attention and its baseline both gained on
 the three unseen domains and lost on flooring, its validation site included; at 1000 steps only the
-validation moved, down (thirty-fourth session). Trained with
-the deformation and the relighting, the flooring model scored better on the flooring test site and worse
-on the three unseen domains (docs/results.md, seventh session). With the false alarms (half the samples), the model with
-attention gained a little over two seeds but stayed below the baseline (thirtieth session). With every
+validation moved, down (thirty-fourth session). Trained with the deformation and the relighting, the
+flooring model scored better on the flooring test site and worse on the three unseen domains
+(docs/results.md, seventh session). With the false alarms (half the samples), the model with attention
+gained a little over two seeds but stayed below the baseline (thirtieth session). With every
 shared paste attended, it lost on both seeds (thirty-first session). They stay as options so those
 experiments can be repeated.
 
@@ -93,8 +93,7 @@ class Augment:
     shared_attended: float = 0.0
 
     def __post_init__(self) -> None:
-        pastes = (self.shared, self.appear, self.disappear)
-        if not (all(0.0 <= p <= 1.0 for p in pastes) and sum(pastes) <= 1.0):
+        if not (all(0.0 <= p <= 1.0 for p in self.pastes) and sum(self.pastes) <= 1.0):
             raise ValueError(
                 f"shared ({self.shared}), appear ({self.appear}) and disappear ({self.disappear}) must be"
                 " probabilities summing to ≤ 1"
@@ -112,6 +111,11 @@ class Augment:
             )
 
     @property
+    def pastes(self) -> tuple[float, ...]:
+        """The probabilities of the pastes, one of which a sample may get (so they sum to at most 1)."""
+        return (self.shared, self.appear, self.disappear)
+
+    @property
     def _tried(self) -> tuple[float, ...]:
         """The probabilities of the tried augmentations, off by default (see the module doc)."""
         return (self.deform, self.relight, self.attention, self.shared_attended)
@@ -119,7 +123,7 @@ class Augment:
     @property
     def active(self) -> bool:
         """Whether anything beyond the shared photometric change happens (what a run records)."""
-        return any(p > 0 for p in (self.shared, self.appear, self.disappear, *self._tried))
+        return any(p > 0 for p in (*self.pastes, *self._tried))
 
 
 def _shifted(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
@@ -180,12 +184,14 @@ def augment(
     for i in range(n):
         draw = rng.random()
         donors = [j for j in with_objects if j != i]
-        if draw < config.shared + config.appear + config.disappear and donors:
+        if draw < sum(config.pastes) and donors:
             j = rng.choice(donors)
             dy, dx = rng.randrange(-H // 2, H // 2), rng.randrange(-W // 2, W // 2)
             where, pixels = _shifted(objects[j], dy, dx), _shifted(batch[0][j], dy, dx)
+            # Shared and appeared objects go into the live frame; a removed one only into the reference.
+            into = ref if draw >= config.shared + config.appear else live
+            into[i] = torch.where(where, pixels, into[i])
             if draw < config.shared:
-                live[i] = torch.where(where, pixels, live[i])
                 sy, sx = (rng.randint(-config.max_shift, config.max_shift) for _ in range(2))
                 gain = 1.0 + rng.uniform(-config.gain, config.gain)
                 ref_where = _shifted(where, sy, sx)
@@ -194,10 +200,7 @@ def augment(
                 if config.shared_attended > 0 and rng.random() < config.shared_attended:
                     _attend(att[i], where | ref_where)
             else:
-                # A paste into the live frame appeared; one into the reference was removed. Either way the
-                # live pixels under it show what the reference does not.
-                changed = live if draw < config.shared + config.appear else ref
-                changed[i] = torch.where(where, pixels, changed[i])
+                # Appeared or removed: either way the live pixels under it show what the reference does not.
                 mask[i][where] = 1
                 _attend(att[i], where)
         if config.attention > 0 and rng.random() < config.attention:
