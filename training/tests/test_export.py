@@ -8,7 +8,7 @@ from torch import nn
 from changedet_training.export import detector_scoring, export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import CONFIG as LITE
-from changedet_training.models.cscdnet_lite import cscdnet_lite
+from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
 from changedet_training.models.patch_descriptor import PatchDescriptor
 from changedet_training.models.siamese import SiameseChangeNet
 
@@ -68,8 +68,9 @@ def check_detector(model, path):
     )
 
 
-def test_lite_detector_export_contract_and_parity(tmp_path):
-    check_detector(cscdnet_lite().eval(), tmp_path / "lite.onnx")
+@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated])
+def test_lite_detector_export_contract_and_parity(tmp_path, make):
+    check_detector(make().eval(), tmp_path / "lite.onnx")
 
 
 def test_attention_resize_agrees_with_onnxruntime_at_the_faithful_size(tmp_path):

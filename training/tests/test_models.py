@@ -5,7 +5,7 @@ from torch.nn import functional as F
 
 from changedet_training.macs import count_macs
 from changedet_training.models.cscdnet import cscdnet
-from changedet_training.models.cscdnet_lite import cscdnet_lite
+from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
 from changedet_training.models.patch_descriptor import PatchDescriptor
 from changedet_training.models.siamese import resize_nearest
 
@@ -37,8 +37,9 @@ def test_faithful_cscdnet_forward_shape():
     assert out.shape == (1, 1, 128, 192)
 
 
-def test_lite_fits_its_budget():
-    model = cscdnet_lite().eval()
+@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated])
+def test_lite_fits_its_budget(make):
+    model = make().eval()
     h, w = model.config.input_size
     assert h % 64 == 0 and w % 64 == 0
     x = torch.rand(1, 3, h, w)
@@ -57,6 +58,44 @@ def test_detector_output_is_a_probability_and_attention_matters():
     assert full.shape == (1, 1, 128, 192)
     assert full.min() >= 0 and full.max() <= 1
     assert not torch.allclose(full, masked)
+
+
+def _gated_copy(strength_logit: float) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """A plain lite model and the gated one with the same weights, every gate's θ set to ``strength_logit``."""
+    torch.manual_seed(0)
+    plain = cscdnet_lite().eval()
+    gated = cscdnet_lite_gated().eval()
+    missing, unexpected = gated.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("gates.") for k in missing)
+    with torch.no_grad():
+        for gate in gated.gates.values():
+            gate.theta.fill_(strength_logit)
+    return plain, gated
+
+
+def test_mask_gate_at_full_strength_is_the_papers_product():
+    plain, gated = _gated_copy(20.0)  # a = sigmoid(100) = 1 in float32
+    live, ref = torch.rand(1, 3, 128, 192), torch.rand(1, 3, 128, 192)
+    mask = (torch.rand(1, 1, 30, 40) > 0.5).float()
+    with torch.no_grad():
+        assert torch.allclose(plain(live, ref, mask), gated(live, ref, mask), atol=1e-6)
+
+
+def test_mask_gate_at_zero_strength_ignores_the_mask():
+    plain, gated = _gated_copy(-20.0)  # a = 0: every feature passes
+    live, ref = torch.rand(1, 3, 128, 192), torch.rand(1, 3, 128, 192)
+    with torch.no_grad():
+        off = gated(live, ref, torch.zeros(1, 1, 30, 40))
+        assert torch.allclose(off, gated(live, ref, torch.ones(1, 1, 30, 40)), atol=1e-6)
+        assert torch.allclose(off, plain(live, ref, torch.ones(1, 1, 30, 40)), atol=1e-6)
+        assert not torch.allclose(off, plain(live, ref, torch.zeros(1, 1, 30, 40)))
+
+
+def test_mask_gate_starts_near_the_product_and_is_trained():
+    gated = cscdnet_lite_gated()
+    strengths = [torch.sigmoid(g.GAIN * g.theta) for g in gated.gates.values()]
+    assert all(torch.allclose(a, torch.tensor(0.8808), atol=1e-3) for a in strengths)
+    assert {n for n, p in gated.named_parameters() if p.requires_grad} >= {"gates.0.theta", "gates.2.theta"}
 
 
 @pytest.mark.parametrize("size", [(480, 640), (64, 96)])

@@ -5,9 +5,14 @@ of the width and one block per stage, correlation displacements cut from ±20 to
 and ±6 at 1/2 (49 channels), both with stride 2, and a narrower decoder. Input 384×512 (height×width,
 multiples of 64, the 640×480 aspect ratio). Budget: ≤ 6 GMAC per frame pair, ≤ 25 MB on disk
 (``tests/test_models.py`` checks both).
+
+``cscdnet-lite-gated`` is the same network with a learned per-channel strength of the attention mask
+(``MaskGate``), a departure from the paper's plain product measured in ``docs/results.md``.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 from .siamese import SiameseChangeNet, SiameseConfig
 
@@ -25,3 +30,10 @@ CONFIG = SiameseConfig(
 
 def cscdnet_lite() -> SiameseChangeNet:
     return SiameseChangeNet(CONFIG)
+
+
+GATED = replace(CONFIG, arch="cscdnet-lite-gated", mask_gate=True)
+
+
+def cscdnet_lite_gated() -> SiameseChangeNet:
+    return SiameseChangeNet(GATED)

@@ -2,8 +2,9 @@
 
 Two encoders (separate or shared weights) see the live and the warped reference image. The attention
 mask (the patch grid of DESIGN §2 step 2, binary) is resized by nearest neighbour to the 1/8 and 1/2
-feature maps and multiplied into both branches there; the masked features feed the correlation layers
-(1/8 and 1/2, as in CSCDNet) and the decoder's skip connections at those levels. A U-Net decoder
+feature maps and multiplied into both branches there (or, with ``mask_gate``, blended in per channel by
+``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in CSCDNet) and the
+decoder's skip connections at those levels. A U-Net decoder
 concatenates both branches at every level (plus the correlation at 1/8 and 1/2), upsampling by 2 with
 bilinear interpolation, and a 1×1 head gives 2 classes; the output is the softmax of class 1 (change).
 
@@ -33,6 +34,7 @@ class SiameseConfig:
     decoder: tuple[int, int, int, int, int, int, int]  # widths at 1/64, 1/32, 1/16, 1/8, 1/4, 1/2, 1/1
     input_size: tuple[int, int]  # (height, width) the model is exported at
     attention_grid: tuple[int, int] = (30, 40)  # (h, w)
+    mask_gate: bool = False  # learn, per channel, how much of the mask each masked feature takes
 
 
 def resize_nearest(x: torch.Tensor, size: torch.Size | tuple[int, int]) -> torch.Tensor:
@@ -53,6 +55,26 @@ def conv_bn_relu(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, kernel, 1, kernel // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
     )
+
+
+class MaskGate(nn.Module):
+    """Per-channel strength ``a`` of the attention mask: features are multiplied by 1 − a + a·mask.
+
+    With a = 1 this is the paper's product; a channel whose a falls keeps its features where the mask is
+    off, so the network can choose which channels the mask silences. ``a = sigmoid(GAIN·θ)`` starts at
+    sigmoid(2) ≈ 0.88 (near the paper's product); the gain lets Adam's bounded step move ``a`` across
+    its range within a training budget of a few thousand steps.
+    """
+
+    GAIN = 5.0
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.theta = nn.Parameter(torch.full((1, channels, 1, 1), 2.0 / self.GAIN))
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        a = torch.sigmoid(self.GAIN * self.theta)
+        return features * (1.0 - a + a * mask)
 
 
 class SiameseChangeNet(nn.Module):
@@ -80,6 +102,8 @@ class SiameseChangeNet(nn.Module):
         ]
         self.decoder = nn.ModuleList(conv_bn_relu(cin, cout, k) for (cin, k), cout in zip(ins, d))
         self.head = nn.Conv2d(d[6], 2, 1)
+        # The masked levels, 1/2 and 1/8 (encoder outputs 0 and 2); the gate is shared by both branches.
+        self.gates = nn.ModuleDict({"0": MaskGate(w0), "2": MaskGate(w1)}) if c.mask_gate else None
 
     def logits(self, live: torch.Tensor, reference: torch.Tensor, attention: torch.Tensor) -> torch.Tensor:
         """2-class logits [N,2,H,W]; training uses these with cross-entropy."""
@@ -88,7 +112,11 @@ class SiameseChangeNet(nn.Module):
         # fa/fb: 1/2, 1/4, 1/8, 1/16, 1/32, 1/64
         for i in (0, 2):
             m = resize_nearest(attention, fa[i].shape[-2:])
-            fa[i], fb[i] = fa[i] * m, fb[i] * m
+            if self.gates is None:
+                fa[i], fb[i] = fa[i] * m, fb[i] * m
+            else:
+                gate = self.gates[str(i)]
+                fa[i], fb[i] = gate(fa[i], m), gate(fb[i], m)
         corr = {0: self.corr_half(fa[0], fb[0]), 2: self.corr_eighth(fa[2], fb[2])}
         x = self.decoder[0](torch.cat([fa[5], fb[5]], dim=1))
         for level, scale in enumerate((4, 3, 2, 1, 0), start=1):  # 1/32 … 1/2
