@@ -4,9 +4,9 @@ Two encoders (separate or shared weights) see the live and the warped reference 
 mask (the patch grid of DESIGN §2 step 2, binary) is resized by nearest neighbour to the 1/8 and 1/2
 feature maps and multiplied into both branches there (or, with ``mask_gate``, blended in per channel by
 ``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in CSCDNet) and the
-decoder's skip connections at those levels. A U-Net decoder
-concatenates both branches at every level (plus the correlation at 1/8 and 1/2), upsampling by 2 with
-bilinear interpolation, and a 1×1 head gives 2 classes; the output is the softmax of class 1 (change).
+decoder's skip connections at those levels. A U-Net decoder concatenates both branches at every level
+(plus the correlation at 1/8 and 1/2), upsampling by 2 with bilinear interpolation, and a 1×1 head gives
+2 classes; the output is the softmax of class 1 (change).
 
 Input: RGB in [0,1]; CSCDNet's own scaling (x·255/128 − 1) happens inside. Sides must be multiples of 64.
 """
