@@ -2,11 +2,11 @@
 
 Two encoders (separate or shared weights) see the live and the warped reference image. The attention
 mask (the patch grid of DESIGN §2 step 2, binary) is resized by nearest neighbour to the 1/8 and 1/2
-feature maps and multiplied into both branches there (or, with ``mask_gate``, blended in per channel by
-``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in CSCDNet) and the
-decoder's skip connections at those levels. A U-Net decoder concatenates both branches at every level
-(plus the correlation at 1/8 and 1/2), upsampling by 2 with bilinear interpolation, and a 1×1 head gives
-2 classes; the output is the softmax of class 1 (change).
+feature maps and multiplied into both branches there (``MaskProduct``; or, with ``mask_gate``, blended
+in per channel by ``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in
+CSCDNet) and the decoder's skip connections at those levels. A U-Net decoder concatenates both branches
+at every level (plus the correlation at 1/8 and 1/2), upsampling by 2 with bilinear interpolation, and a
+1×1 head gives 2 classes; the output is the softmax of class 1 (change).
 
 Input: RGB in [0,1]; CSCDNet's own scaling (x·255/128 − 1) happens inside. Sides must be multiples of 64.
 """
@@ -57,6 +57,13 @@ def conv_bn_relu(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
     )
 
 
+class MaskProduct(nn.Module):
+    """The paper's attention layer: features multiplied by the mask, every channel alike."""
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return features * mask
+
+
 class MaskGate(nn.Module):
     """Per-channel strength ``a`` of the attention mask: features are multiplied by 1 − a + a·mask.
 
@@ -102,8 +109,9 @@ class SiameseChangeNet(nn.Module):
         ]
         self.decoder = nn.ModuleList(conv_bn_relu(cin, cout, k) for (cin, k), cout in zip(ins, d))
         self.head = nn.Conv2d(d[6], 2, 1)
-        # The masked levels, 1/2 and 1/8 (encoder outputs 0 and 2); the gate is shared by both branches.
-        self.gates = nn.ModuleDict({"0": MaskGate(w0), "2": MaskGate(w1)}) if c.mask_gate else None
+        # How the mask enters each masked level, 1/2 and 1/8 (encoder outputs 0 and 2), in both branches.
+        gates = {"0": MaskGate(w0), "2": MaskGate(w1)} if c.mask_gate else {"0": MaskProduct(), "2": MaskProduct()}
+        self.gates = nn.ModuleDict(gates)
 
     def logits(self, live: torch.Tensor, reference: torch.Tensor, attention: torch.Tensor) -> torch.Tensor:
         """2-class logits [N,2,H,W]; training uses these with cross-entropy."""
@@ -112,11 +120,8 @@ class SiameseChangeNet(nn.Module):
         # fa/fb: 1/2, 1/4, 1/8, 1/16, 1/32, 1/64
         for i in (0, 2):
             m = resize_nearest(attention, fa[i].shape[-2:])
-            if self.gates is None:
-                fa[i], fb[i] = fa[i] * m, fb[i] * m
-            else:
-                gate = self.gates[str(i)]
-                fa[i], fb[i] = gate(fa[i], m), gate(fb[i], m)
+            gate = self.gates[str(i)]
+            fa[i], fb[i] = gate(fa[i], m), gate(fb[i], m)
         corr = {0: self.corr_half(fa[0], fb[0]), 2: self.corr_eighth(fa[2], fb[2])}
         x = self.decoder[0](torch.cat([fa[5], fb[5]], dim=1))
         for level, scale in enumerate((4, 3, 2, 1, 0), start=1):  # 1/32 … 1/2
