@@ -51,6 +51,7 @@ from .data.crops import random_crop
 from .data.sim import Dataset
 from .export import DETECTORS
 from .losses import balanced_change_weight, change_fraction, change_loss
+from .models.siamese import MaskGate
 from .runs import (
     add_training_arguments,
     optimise,
@@ -176,6 +177,12 @@ def main(argv: list[str] | None = None) -> None:
         default=0.0,
         help="chance per shared paste that its cells are attended too",
     )
+    p.add_argument(
+        "--gate-start",
+        type=float,
+        default=None,
+        help="strength in (0,1) every mask gate starts from (gated archs; default: the gate's own, 0.88)",
+    )
     add_training_arguments(p, steps=120, lr=1e-4, checkpoint_every=50)
     args = p.parse_args(argv)
     try:
@@ -196,6 +203,15 @@ def main(argv: list[str] | None = None) -> None:
     log = setup_log(args.run)
     model = DETECTORS[args.arch]()
     cfg = model.config
+    if args.gate_start is not None:
+        gates = [m for m in model.modules() if isinstance(m, MaskGate)]
+        if not gates:
+            p.error(f"--gate-start: arch {args.arch} has no mask gates")
+        try:
+            for gate in gates:
+                gate.start_at(args.gate_start)
+        except ValueError as err:
+            p.error(f"--gate-start: {err}")
     domains = args.domains.split(",")
     if args.warp == "pipeline":
         if args.preprocessed is None:
@@ -261,6 +277,7 @@ def main(argv: list[str] | None = None) -> None:
         "lr": args.lr,
         "lr_schedule": args.lr_schedule,
         "augment": asdict(augmentation) if augmentation.active else None,
+        "gate_start": args.gate_start,
     }
     step = 0
     ckpt = args.run / "last.pt"

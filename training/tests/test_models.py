@@ -7,7 +7,7 @@ from changedet_training.macs import count_macs
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
 from changedet_training.models.patch_descriptor import PatchDescriptor
-from changedet_training.models.siamese import resize_nearest
+from changedet_training.models.siamese import MaskGate, resize_nearest
 
 
 def params(model: nn.Module) -> int:
@@ -96,6 +96,17 @@ def test_mask_gate_starts_near_the_product_and_is_trained():
     strengths = [torch.sigmoid(g.GAIN * g.theta) for g in gated.gates.values()]
     assert all(torch.allclose(a, torch.tensor(0.8808), atol=1e-3) for a in strengths)
     assert {n for n, p in gated.named_parameters() if p.requires_grad} >= {"gates.0.theta", "gates.2.theta"}
+
+
+def test_mask_gate_starts_at_a_chosen_strength_strictly_inside_0_1():
+    gate = MaskGate(4)
+    gate.start_at(0.5)
+    assert torch.allclose(torch.sigmoid(gate.GAIN * gate.theta), torch.full((1, 4, 1, 1), 0.5))
+    gate.start_at(0.1)
+    assert torch.allclose(torch.sigmoid(gate.GAIN * gate.theta), torch.full((1, 4, 1, 1), 0.1))
+    for outside in (0.0, 1.0, -0.2, 1.5):
+        with pytest.raises(ValueError, match="strictly between 0 and 1"):
+            gate.start_at(outside)
 
 
 @pytest.mark.parametrize("size", [(480, 640), (64, 96)])

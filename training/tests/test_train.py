@@ -193,6 +193,25 @@ def test_a_detector_trains_on_one_stage_1_and_says_which(tiny_dataset, tmp_path,
     assert info["label"].startswith("pipeline: changedet preprocess --camera (T=0)"), info["label"]
 
 
+def test_gate_start_sets_where_the_mask_gates_begin_and_is_refused_without_gates(tiny_dataset, tmp_path, capsys):
+    """``--gate-start`` reaches every gate of a gated arch (lr 0 keeps the start through one step), is
+    recorded with the run, and is an error for an arch without gates or outside (0, 1)."""
+    args = ["--data", str(tiny_dataset), "--domains", "flooring", "--warp", "gt-flow", "--batch", "1", "--steps", "1"]
+    with pytest.raises(SystemExit):
+        train_detector.main(args + ["--gate-start", "0.5", "--run", str(tmp_path / "plain")])
+    assert "--gate-start: arch cscdnet-lite has no mask gates" in capsys.readouterr().err
+    gated = args + ["--arch", "cscdnet-lite-gated"]
+    with pytest.raises(SystemExit):
+        train_detector.main(gated + ["--gate-start", "1", "--run", str(tmp_path / "one")])
+    assert "strictly between 0 and 1, not 1.0" in capsys.readouterr().err
+    run = tmp_path / "half"
+    train_detector.main(gated + ["--gate-start", "0.5", "--lr", "0", "--run", str(run)])
+    state = torch.load(run / "last.pt", weights_only=False)
+    thetas = [v for k, v in state["model"].items() if k.startswith("gates.")]
+    assert len(thetas) == 2 and all(torch.allclose(torch.sigmoid(5.0 * t), torch.tensor(0.5)) for t in thetas)
+    assert state["extra"]["gate_start"] == 0.5
+
+
 def test_validation_chooses_the_scoring_as_well_as_the_threshold():
     """When the alignment certainty is low exactly on the changes, the product hides them: validation
     must then choose the probability alone, with its own threshold."""

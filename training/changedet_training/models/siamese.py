@@ -13,6 +13,7 @@ Input: RGB in [0,1]; CSCDNet's own scaling (x·255/128 − 1) happens inside. Si
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -69,8 +70,9 @@ class MaskGate(nn.Module):
 
     With a = 1 this is the paper's product; a channel whose a falls keeps its features where the mask is
     off, so the network can choose which channels the mask silences. ``a = sigmoid(GAIN·θ)`` starts at
-    sigmoid(2) ≈ 0.88 (near the paper's product); the gain lets Adam's bounded step move ``a`` across
-    its range within a training budget of a few thousand steps.
+    sigmoid(2) ≈ 0.88 (near the paper's product), or where ``start_at`` puts it (training's
+    ``--gate-start``); the gain lets Adam's bounded step move ``a`` across its range within a training
+    budget of a few thousand steps.
     """
 
     GAIN = 5.0
@@ -78,6 +80,13 @@ class MaskGate(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
         self.theta = nn.Parameter(torch.full((1, channels, 1, 1), 2.0 / self.GAIN))
+
+    def start_at(self, strength: float) -> None:
+        """Set every channel's strength to ``strength`` in (0, 1): where training starts the gate from."""
+        if not 0.0 < strength < 1.0:
+            raise ValueError(f"a gate's strength lies strictly between 0 and 1, not {strength}")
+        with torch.no_grad():
+            self.theta.fill_(math.log(strength / (1.0 - strength)) / self.GAIN)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         a = torch.sigmoid(self.GAIN * self.theta)
