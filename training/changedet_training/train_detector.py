@@ -200,7 +200,6 @@ def main(argv: list[str] | None = None) -> None:
 
     torch.set_num_threads(args.threads)
     rng = seed_everything(args.seed)
-    log = setup_log(args.run)
     model = DETECTORS[args.arch]()
     cfg = model.config
     if args.gate_start is not None:
@@ -212,6 +211,7 @@ def main(argv: list[str] | None = None) -> None:
                 gate.start_at(args.gate_start)
         except ValueError as err:
             p.error(f"--gate-start: {err}")
+    log = setup_log(args.run)
     domains = args.domains.split(",")
     if args.warp == "pipeline":
         if args.preprocessed is None:

@@ -76,10 +76,12 @@ class MaskGate(nn.Module):
     """
 
     GAIN = 5.0
+    START = 1.0 / (1.0 + math.exp(-2.0))
 
     def __init__(self, channels: int):
         super().__init__()
-        self.theta = nn.Parameter(torch.full((1, channels, 1, 1), 2.0 / self.GAIN))
+        self.theta = nn.Parameter(torch.empty(1, channels, 1, 1))
+        self.start_at(self.START)
 
     def start_at(self, strength: float) -> None:
         """Set every channel's strength to ``strength`` in (0, 1): where training starts the gate from."""
