@@ -22,14 +22,19 @@ import onnxruntime as ort
 import torch
 
 from .models.cscdnet import cscdnet
-from .models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
+from .models.cscdnet_lite import cscdnet_lite, cscdnet_lite_dilated, cscdnet_lite_gated
 from .models.patch_descriptor import PatchDescriptor
 from .models.siamese import SiameseChangeNet
 
 OPSET = 17
 CONTRACT_VERSION = "1"
 DESCRIPTOR_SIZE = (480, 640)  # (height, width): the attention grid is 30×40 at this size
-DETECTORS = {"cscdnet": cscdnet, "cscdnet-lite": cscdnet_lite, "cscdnet-lite-gated": cscdnet_lite_gated}
+DETECTORS = {
+    "cscdnet": cscdnet,
+    "cscdnet-lite": cscdnet_lite,
+    "cscdnet-lite-gated": cscdnet_lite_gated,
+    "cscdnet-lite-dilated": cscdnet_lite_dilated,
+}
 
 
 def descriptor_metadata(model: PatchDescriptor, size: tuple[int, int], extra: dict[str, str]) -> dict[str, str]:

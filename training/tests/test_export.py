@@ -8,7 +8,7 @@ from torch import nn
 from changedet_training.export import detector_scoring, export_descriptor, export_detector, parity
 from changedet_training.models.cscdnet import cscdnet
 from changedet_training.models.cscdnet_lite import CONFIG as LITE
-from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
+from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_dilated, cscdnet_lite_gated
 from changedet_training.models.patch_descriptor import PatchDescriptor
 from changedet_training.models.siamese import SiameseChangeNet
 
@@ -68,7 +68,7 @@ def check_detector(model, path):
     )
 
 
-@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated])
+@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated, cscdnet_lite_dilated])
 def test_lite_detector_export_contract_and_parity(tmp_path, make):
     check_detector(make().eval(), tmp_path / "lite.onnx")
 

@@ -5,7 +5,7 @@ from torch.nn import functional as F
 
 from changedet_training.macs import count_macs
 from changedet_training.models.cscdnet import cscdnet
-from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_gated
+from changedet_training.models.cscdnet_lite import cscdnet_lite, cscdnet_lite_dilated, cscdnet_lite_gated
 from changedet_training.models.patch_descriptor import PatchDescriptor
 from changedet_training.models.siamese import MaskGate, resize_nearest
 
@@ -37,7 +37,7 @@ def test_faithful_cscdnet_forward_shape():
     assert out.shape == (1, 1, 128, 192)
 
 
-@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated])
+@pytest.mark.parametrize("make", [cscdnet_lite, cscdnet_lite_gated, cscdnet_lite_dilated])
 def test_lite_fits_its_budget(make):
     model = make().eval()
     h, w = model.config.input_size
@@ -58,6 +58,24 @@ def test_detector_output_is_a_probability_and_attention_matters():
     assert full.shape == (1, 1, 128, 192)
     assert full.min() >= 0 and full.max() <= 1
     assert not torch.allclose(full, masked)
+
+
+def test_the_dilated_arch_grows_the_mask_by_one_cell_before_it_is_used():
+    """The same weights see one attended cell as the plain arch sees the 3×3 block around it, clipped at
+    the grid's border; an all-ones or all-zeros mask is left as it is."""
+    torch.manual_seed(0)
+    plain = cscdnet_lite().eval()
+    dilated = cscdnet_lite_dilated().eval()
+    dilated.load_state_dict(plain.state_dict())
+    live, ref = torch.rand(1, 3, 128, 192), torch.rand(1, 3, 128, 192)
+    cells, blocks = torch.zeros(1, 1, 30, 40), torch.zeros(1, 1, 30, 40)
+    cells[0, 0, 10, 10] = cells[0, 0, 0, 39] = 1
+    blocks[0, 0, 9:12, 9:12] = blocks[0, 0, 0:2, 38:40] = 1
+    with torch.no_grad():
+        assert torch.equal(dilated(live, ref, cells), plain(live, ref, blocks))
+        assert not torch.allclose(dilated(live, ref, cells), plain(live, ref, cells))
+        for uniform in (torch.zeros(1, 1, 30, 40), torch.ones(1, 1, 30, 40)):
+            assert torch.equal(dilated(live, ref, uniform), plain(live, ref, uniform))
 
 
 def _gated_copy(strength_logit: float) -> tuple[torch.nn.Module, torch.nn.Module]:

@@ -8,6 +8,13 @@ multiples of 64, the 640×480 aspect ratio). Budget: ≤ 6 GMAC per frame pair, 
 
 ``cscdnet-lite-gated`` is the same network with a learned per-channel strength of the attention mask
 (``MaskGate``), a departure from the paper's plain product measured in ``docs/results.md``.
+
+``cscdnet-lite-dilated`` grows the mask by one cell in every direction inside the network, before it is
+multiplied in. Why: the mask holds only half of the changed pixels on the hallway and store test sites, a
+third on the checkerboard flooring site, and one cell more holds 70–90 % of them (docs/results.md,
+twenty-eighth session); on the training sites it already holds 96 %, in a third of the frame, so the
+undilated mask nearly says "changed" there, a shortcut that does not transfer. The dilation is part of the
+graph, so the service feeds the mask it computes and needs no setting of its own.
 """
 
 from __future__ import annotations
@@ -37,3 +44,10 @@ GATED = replace(CONFIG, arch="cscdnet-lite-gated", mask_gate=True)
 
 def cscdnet_lite_gated() -> SiameseChangeNet:
     return SiameseChangeNet(GATED)
+
+
+DILATED = replace(CONFIG, arch="cscdnet-lite-dilated", attention_dilation=1)
+
+
+def cscdnet_lite_dilated() -> SiameseChangeNet:
+    return SiameseChangeNet(DILATED)

@@ -36,6 +36,7 @@ class SiameseConfig:
     input_size: tuple[int, int]  # (height, width) the model is exported at
     attention_grid: tuple[int, int] = (30, 40)  # (h, w)
     mask_gate: bool = False  # learn, per channel, how much of the mask each masked feature takes
+    attention_dilation: int = 0  # cells by which the mask grows (a max over (2d+1)² cells) before it is used
 
 
 def resize_nearest(x: torch.Tensor, size: torch.Size | tuple[int, int]) -> torch.Tensor:
@@ -128,6 +129,9 @@ class SiameseChangeNet(nn.Module):
         """2-class logits [N,2,H,W]; training uses these with cross-entropy."""
         fa = self.encoder_live(live * (255.0 / 128.0) - 1.0)
         fb = self.encoder_ref(reference * (255.0 / 128.0) - 1.0)
+        d = self.config.attention_dilation
+        if d:
+            attention = F.max_pool2d(attention, 2 * d + 1, stride=1, padding=d)
         # fa/fb: 1/2, 1/4, 1/8, 1/16, 1/32, 1/64
         for i in (0, 2):
             m = resize_nearest(attention, fa[i].shape[-2:])
