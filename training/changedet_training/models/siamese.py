@@ -1,12 +1,13 @@
 """The CSCDNet shape, shared by the faithful model and its light variant.
 
 Two encoders (separate or shared weights) see the live and the warped reference image. The attention
-mask (the patch grid of DESIGN §2 step 2, binary) is resized by nearest neighbour to the 1/8 and 1/2
-feature maps and multiplied into both branches there (``MaskProduct``; or, with ``mask_gate``, blended
-in per channel by ``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in
-CSCDNet) and the decoder's skip connections at those levels. A U-Net decoder concatenates both branches
-at every level (plus the correlation at 1/8 and 1/2), upsampling by 2 with bilinear interpolation, and a
-1×1 head gives 2 classes; the output is the softmax of class 1 (change).
+mask (the patch grid of DESIGN §2 step 2, binary; with ``attention_dilation`` d, first grown by d cells,
+a maximum over (2d+1)² cells) is resized by nearest neighbour to the 1/8 and 1/2 feature maps and
+multiplied into both branches there (``MaskProduct``; or, with ``mask_gate``, blended in per channel by
+``MaskGate``); the masked features feed the correlation layers (1/8 and 1/2, as in CSCDNet) and the
+decoder's skip connections at those levels. A U-Net decoder concatenates both branches at every level
+(plus the correlation at 1/8 and 1/2), upsampling by 2 with bilinear interpolation, and a 1×1 head gives
+2 classes; the output is the softmax of class 1 (change).
 
 Input: RGB in [0,1]; CSCDNet's own scaling (x·255/128 − 1) happens inside. Sides must be multiples of 64.
 """
