@@ -10,10 +10,10 @@ multiples of 64, the 640×480 aspect ratio). Budget: ≤ 6 GMAC per frame pair, 
 (``MaskGate``), a departure from the paper's plain product measured in ``docs/results.md``.
 
 ``cscdnet-lite-dilated`` grows the mask by one cell in every direction inside the network, before it is
-multiplied in. Why: on the training sites the ``disagreement`` mask holds 98 % of the changed pixels in a
-quarter of the frame, so it nearly says "changed" there, a shortcut that does not transfer; on the
-hallway test site it holds 59 % of them. One cell more holds 70–99 % on every site and flags 39 % of the
-validation frame (docs/results.md, thirty-seventh session). The dilation is part of the
+multiplied in. Why: on the validation flooring site the ``disagreement`` mask holds 98 % of the changed
+pixels in a quarter of the frame, so on flooring it nearly says "changed", a shortcut that does not
+transfer; on the hallway test site it holds 59 % of them. One cell more holds 70–99 % on every site and
+flags 39 % of the validation frame (docs/results.md, thirty-seventh session). The dilation is part of the
 graph, so the service feeds the mask it computes and needs no setting of its own.
 """
 
