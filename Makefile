@@ -169,30 +169,35 @@ domain_pre = $(MODEL_DATA)/pre-$(1)/preprocess.json $(foreach s,$(TRAIN_SITES) $
 # train side by side (`make -j2 train-detector train-detector-baseline`). 2000 steps and seed 1 since the
 # thirty-third session: the shipped default's (validation chose it over the 1000-step seed-0 model,
 # docs/results.md, thirty-second session).
-DETECTOR_RECIPE = --arch cscdnet-lite --steps $(DETECTOR_STEPS) --seed $(DETECTOR_SEED) --batch 8 --crop 192x256 \
+DETECTOR_RECIPE = --steps $(DETECTOR_STEPS) --seed $(DETECTOR_SEED) --batch 8 --crop 192x256 \
 	--change-weight auto --dice 1 --augment-shared 0.5 --augment-appear 0.25 --lr 1e-3 --lr-schedule cosine --threads 1
 DETECTOR_STEPS ?= 2000
 DETECTOR_SEED ?= 1
-# $(call train_domain,DOMAIN,POLARITY): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
+# The default detector's arch, `cscdnet-lite-dilated` since the thirty-eighth session: the light CSCDNet whose
+# attention mask grows by one cell inside the graph (validation chose it, docs/results.md). The baselines
+# train the plain `cscdnet-lite`, the same network when the attention is all ones.
+DETECTOR_ARCH ?= cscdnet-lite-dilated
+BASELINE_ARCH = cscdnet-lite
+# $(call train_domain,DOMAIN,POLARITY,ARCH): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
 train_domain = cd training && $(TRAIN_PY) -m changedet_training.train_detector --warp pipeline --domains $(1) \
 	--preprocessed $(MODEL_DATA)/pre-$(1) $(foreach s,$(TRAIN_SITES),$(MODEL_DATA)/pre-$(1)-$(s)) \
-	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) \
+	--val-preprocessed $(MODEL_DATA)/pre-$(1)-$(VAL_SITE) --polarity $(2) --arch $(3) \
 	--run $(CKPT)/det-$(1)-$(2) $(DETECTOR_RECIPE)
 
 # The default detector's attention polarity, `disagreement` since the thirty-third session (the twenty-ninth
 # session's; docs/results.md); `DETECTOR_POLARITY=unexplained` trains (and exports) the earlier default's.
 DETECTOR_POLARITY ?= disagreement
 train-detector: $(VPY) $(call domain_pre,flooring) ## The default detector: five flooring sites, attention `disagreement`
-	$(call train_domain,flooring,$(DETECTOR_POLARITY))
+	$(call train_domain,flooring,$(DETECTOR_POLARITY),$(DETECTOR_ARCH))
 
 train-detector-baseline: $(VPY) $(call domain_pre,flooring) ## The baseline: same data, seed and steps, attention = ones
-	$(call train_domain,flooring,none)
+	$(call train_domain,flooring,none,$(BASELINE_ARCH))
 
 train-detector-store: $(VPY) $(call domain_pre,store) ## Cross-domain table: the same recipe on five store sites
-	$(call train_domain,store,$(DETECTOR_POLARITY))
+	$(call train_domain,store,$(DETECTOR_POLARITY),$(DETECTOR_ARCH))
 
 train-detector-store-baseline: $(VPY) $(call domain_pre,store) ## Its baseline (attention = ones)
-	$(call train_domain,store,none)
+	$(call train_domain,store,none,$(BASELINE_ARCH))
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
 	cd training && $(TRAIN_PY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
@@ -231,7 +236,7 @@ quantize-detector: $(VPY) $(MODEL_DATA)/pre-flooring-$(VAL_SITE)/preprocess.json
 	  --val-preprocessed $(MODEL_DATA)/pre-flooring-$(VAL_SITE)
 
 export-detector: $(VPY) ## models/change_detector.onnx from `make train-detector` (threshold from its validation)
-	cd training && $(VPY) -m changedet_training.export detector --arch cscdnet-lite --polarity $(DETECTOR_POLARITY) \
+	cd training && $(VPY) -m changedet_training.export detector --arch $(DETECTOR_ARCH) --polarity $(DETECTOR_POLARITY) \
 	  --checkpoint $(CKPT)/det-flooring-$(DETECTOR_POLARITY)/last.pt \
 	  --metrics $(CKPT)/det-flooring-$(DETECTOR_POLARITY)/metrics.json \
 	  --out ../models/change_detector.onnx
