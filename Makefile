@@ -174,8 +174,9 @@ DETECTOR_RECIPE = --steps $(DETECTOR_STEPS) --seed $(DETECTOR_SEED) --batch 8 --
 DETECTOR_STEPS ?= 2000
 DETECTOR_SEED ?= 1
 # The default detector's arch, `cscdnet-lite-dilated` since the thirty-eighth session: the light CSCDNet whose
-# attention mask grows by one cell inside the graph (validation chose it, docs/results.md). The baselines
-# train the plain `cscdnet-lite`, the same network when the attention is all ones.
+# attention mask grows by one cell inside the graph (it led its baseline on the average of four seed-matched
+# pairs, and validation chose the seed; docs/results.md). The baselines and the development detector train
+# the plain `cscdnet-lite`, the same network when the attention is all ones.
 DETECTOR_ARCH ?= cscdnet-lite-dilated
 BASELINE_ARCH = cscdnet-lite
 # $(call train_domain,DOMAIN,POLARITY,ARCH): checkpoints in $(CKPT)/det-DOMAIN-POLARITY (resumable)
@@ -200,7 +201,7 @@ train-detector-store-baseline: $(VPY) $(call domain_pre,store) ## Its baseline (
 	$(call train_domain,store,none,$(BASELINE_ARCH))
 
 train-detector-dev: $(VPY) $(MODEL_DATA)/sim-small/manifest.json ## DEVELOPMENT detector: GT-flow warping, attention=ones
-	cd training && $(TRAIN_PY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch cscdnet-lite \
+	cd training && $(TRAIN_PY) -m changedet_training.train_detector --data $(MODEL_DATA)/sim-small --arch $(BASELINE_ARCH) \
 	  --warp gt-flow --run $(CKPT)/detector-lite-dev --steps 120 --batch 2
 
 eval: $(MODEL_DATA)/sim-test/manifest.json $(ORT_LIB) ## changedet eval of the shipped detector on unseen sites (docs/results.md)
