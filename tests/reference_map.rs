@@ -714,8 +714,19 @@ async fn changes_are_watched_as_they_are_stored(backend: Backend) {
     }
     let mut again = again.expect("a watch is accepted once another client has gone");
 
-    // Refusals before anything is sent: the field at fault is named.
+    // Refusals before anything is sent: the field at fault is named. A malformed request is refused as
+    // such even while every watch is taken.
+    let (got, body) = server.get_json("/v1/sites/lab/changes/watch?after=nope").await;
+    assert_eq!((got, body["error"]["code"].as_str()), (400, Some("invalid_argument")), "{body}");
     drop(resumed_grpc);
+    // The server notices the gRPC client's going in its own time; the cases below need a free place.
+    for _ in 0..100 {
+        if server.service.open_watches() < 4 {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert!(server.service.open_watches() < 4, "the dropped gRPC watch still holds its place");
     let unknown = uuid::Uuid::new_v4();
     for (path, status, code) in [
         ("/v1/sites/nowhere/changes/watch", 404, "not_found"),
