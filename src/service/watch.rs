@@ -121,19 +121,18 @@ impl Service {
         let site = SiteId::parse(site)?;
         self.inner.indexes.get(&site)?;
         let scope = scope(filter.min_confidence, [filter.x_min, filter.x_max, filter.y_min, filter.y_max])?;
+        // A malformed cursor is told so whether or not a watch is free; looking it up in the database
+        // waits until one is.
         let cursor = match last_event_id.filter(|a| !a.is_empty()) {
             Some(id) => Some(("Last-Event-ID", id)),
             None => filter.after.as_deref().filter(|a| !a.is_empty()).map(|id| ("after", id)),
-        };
-        // A malformed request is told so whether or not a watch is free; looking the cursor up in the
-        // database waits until one is.
-        let cursor = cursor
-            .map(|(field, after)| {
-                parse_change_id(after)
-                    .map(|id| (field, id))
-                    .map_err(|_| Error::from(Invalid::new(field, format!("must be the id of a change, got {after:?}"))))
-            })
-            .transpose()?;
+        }
+        .map(|(field, after)| {
+            parse_change_id(after)
+                .map(|id| (field, id))
+                .map_err(|_| Error::from(Invalid::new(field, format!("must be the id of a change, got {after:?}"))))
+        })
+        .transpose()?;
         let permit = self.inner.watches.admit()?;
         let db = self.inner.storage.db.clone();
         let mut delivered = Delivered::since(crate::domain::now().timestamp_micros());
